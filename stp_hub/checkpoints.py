@@ -1,0 +1,320 @@
+"""Read every published STP weight file into one canonical layout, and write stp_hub's own.
+
+Pure functions from a file to ``(state dict, metadata)``: the container is detected from the
+file itself, never trusted from its name. Loading is safe: safetensors, or
+``torch.load(weights_only=True, mmap=True)`` with only ``argparse.Namespace`` allow-listed
+(the authors' training checkpoint stores its ``args`` as one). Nothing here builds modules.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pickle
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Mapping, Optional, Tuple, Union
+
+import torch
+
+from .errors import CheckpointError
+from .layout import (describe_problems, encoder_layout, full_layout, infer_arch, layout_problems,
+                     sincos_pos_table, split_encoder, strip_wrapper_prefixes)
+from .registry import ArchConfig, DataConfig, DecoderConfig
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+CONFIG_NAME = "config.json"
+WEIGHTS_NAME = "model.safetensors"
+FORMAT_VERSION = 1
+#: ``pos_embed`` must equal the fixed formula to this tolerance; a learned table means the
+#: file is not an STP/MAE-style checkpoint (a supervised timm ViT, say).
+POS_EMBED_ATOL = 1e-5
+
+
+@dataclass
+class Checkpoint:
+    """A state dict in the published key layout plus what the container said about it."""
+
+    state_dict: Dict[str, torch.Tensor]
+    container: str  # "training" | "full" | "encoder" | "state_dict" | "safetensors" | "stp_hub"
+    path: Path
+    metadata: Dict[str, Any] = field(default_factory=dict)
+    arch: Optional[ArchConfig] = None
+    data_config: Optional[DataConfig] = None
+
+    @property
+    def has_decoders(self) -> bool:
+        return any(k.startswith("decoder_") for k in self.state_dict)
+
+
+# ---------------------------------------------------------------------------- reading
+def _torch_load(path: Path) -> Any:
+    def load(mmap: bool) -> Any:
+        with torch.serialization.safe_globals([argparse.Namespace]):
+            return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
+
+    try:
+        # mmap keeps the 1.75 GB training checkpoint's optimizer state on disk: only the
+        # tensors we touch are paged in.
+        return load(mmap=zipfile.is_zipfile(path))
+    except pickle.UnpicklingError as e:
+        raise CheckpointError(
+            f"{path} holds Python objects that are not safe to unpickle ({_first_line(e)}). stp_hub only "
+            "loads tensors, containers and argparse.Namespace. If you trust the file, re-save its state "
+            "dict: torch.save(torch.load(p, weights_only=False)['model'], 'clean.pth')"
+        ) from None
+    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError) as e:
+        raise CheckpointError(
+            f"{path} is not a readable PyTorch checkpoint ({type(e).__name__}: {_first_line(e)}). It may be "
+            "truncated or corrupt: delete it and download it again."
+        ) from None
+
+
+def _first_line(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return text[0][:300] if text else type(e).__name__
+
+
+def _is_safetensors(path: Path) -> bool:
+    try:
+        with open(path, "rb") as f:
+            head = f.read(9)
+    except OSError:
+        return False
+    if len(head) < 9:
+        return False
+    n = int.from_bytes(head[:8], "little")
+    return 0 < n < (100 << 20) and head[8:9] == b"{"
+
+
+def _load_safetensors(path: Path) -> Tuple[Dict[str, torch.Tensor], Dict[str, str]]:
+    from safetensors import SafetensorError, safe_open
+    from safetensors.torch import load_file
+
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = dict(f.metadata() or {})
+        return load_file(str(path)), meta
+    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        raise CheckpointError(
+            f"{path} is not a readable safetensors file ({_first_line(e)}). It may be truncated or "
+            "corrupt: delete it and convert or download it again."
+        ) from None
+
+
+def read_checkpoint(path: PathLike) -> Checkpoint:
+    """Read any published container (or stp_hub's format) into the published key layout.
+
+    Handles the original training checkpoint (``model``/``optimizer``/``scaler``/``epoch``/
+    Namespace ``args``), ``stp_vitb.pth``, ``stp_vitb_encoder.pth``, a bare state dict,
+    a ``.safetensors`` file and a directory holding ``config.json`` + ``model.safetensors``.
+    """
+    path = Path(path)
+    if path.is_dir():
+        return _read_stp_hub_dir(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}: the path does not exist")
+    if path.stat().st_size == 0:
+        raise CheckpointError(f"{path} is empty (0 bytes): delete it and download or convert it again")
+    if _is_safetensors(path):
+        sd, meta = _load_safetensors(path)
+        arch = ArchConfig.from_dict(json.loads(meta["arch"])) if "arch" in meta else None
+        data = DataConfig.from_dict(json.loads(meta["data_config"])) if "data_config" in meta else None
+        return Checkpoint(strip_wrapper_prefixes(sd), "safetensors", path, meta, arch, data)
+    obj = _torch_load(path)
+    return _from_container(obj, path)
+
+
+def _from_container(obj: Any, path: Path) -> Checkpoint:
+    if not isinstance(obj, Mapping):
+        raise CheckpointError(f"{path} holds a {type(obj).__name__}, not a state dict or a checkpoint dict")
+    meta: Dict[str, Any] = {}
+    if "model" in obj and isinstance(obj["model"], Mapping):
+        sd, container = obj["model"], "full"
+        meta = {k: v for k, v in obj.items() if k not in ("model", "optimizer", "scaler")}
+        if "optimizer" in obj:
+            container = "training"
+        elif not any(str(k).startswith("decoder_") for k in sd):
+            container = "encoder"
+        if isinstance(meta.get("args"), argparse.Namespace):
+            meta["args"] = vars(meta["args"])
+    elif "state_dict" in obj and isinstance(obj["state_dict"], Mapping):
+        sd, container = obj["state_dict"], "state_dict"
+    elif all(isinstance(v, torch.Tensor) for v in obj.values()):
+        sd, container = obj, "state_dict"
+    else:
+        keys = ", ".join(map(str, list(obj)[:8]))
+        raise CheckpointError(
+            f"{path} is a dict with keys [{keys}] but no 'model' or 'state_dict' entry and not only tensors: "
+            "it is not a known STP checkpoint container"
+        )
+    not_tensors = [k for k, v in sd.items() if not isinstance(v, torch.Tensor)]
+    if not_tensors:
+        raise CheckpointError(f"{path}: state dict entries that are not tensors: {not_tensors[:5]}")
+    sd = strip_wrapper_prefixes(sd)
+    arch = None
+    if all(k in meta for k in ("embed_dim", "depth", "num_heads", "patch_size")):
+        try:
+            arch = infer_arch(sd, num_heads=int(meta["num_heads"]))
+        except (KeyError, ValueError):
+            arch = None
+    return Checkpoint(dict(sd), container, path, meta, arch)
+
+
+def _read_stp_hub_dir(path: Path) -> Checkpoint:
+    weights, config = path / WEIGHTS_NAME, path / CONFIG_NAME
+    if not weights.is_file():
+        raise CheckpointError(f"{path} is a directory without {WEIGHTS_NAME}: expected stp_hub's format "
+                              f"({CONFIG_NAME} + {WEIGHTS_NAME}), as written by stp_hub.save_pretrained")
+    cfg: Dict[str, Any] = {}
+    if config.is_file():
+        try:
+            cfg = json.loads(config.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            raise CheckpointError(f"{config} is not valid JSON ({e}): fix or delete it") from None
+    sd, meta = _load_safetensors(weights)
+    stp = cfg.get("stp_hub", {})
+    arch = ArchConfig.from_dict(stp["arch"]) if "arch" in stp else None
+    if arch is None and "arch" in meta:
+        arch = ArchConfig.from_dict(json.loads(meta["arch"]))
+    data = DataConfig.from_dict(stp["data_config"]) if "data_config" in stp else None
+    return Checkpoint(strip_wrapper_prefixes(sd), "stp_hub", path, {**meta, "config": cfg}, arch, data)
+
+
+# ---------------------------------------------------------------------------- checking
+def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None) -> Tuple[Dict[str, torch.Tensor], ArchConfig]:
+    """The checked encoder tensors of a checkpoint (decoders dropped) and its architecture.
+
+    Keys and shapes are checked strictly against the encoder layout; the stored position
+    table must be the fixed sin-cos formula.
+    """
+    enc, _dec, other = split_encoder(ckpt.state_dict)
+    if arch is None:
+        arch = ckpt.arch
+    if arch is None:
+        try:
+            arch = infer_arch(enc)
+        except KeyError as e:
+            raise CheckpointError(_layout_message(ckpt, e.args[0] if e.args else str(e), None)) from None
+    expected = encoder_layout(arch)
+    missing, unexpected, bad = layout_problems(enc, expected)
+    unexpected = unexpected + other
+    if missing or unexpected or bad:
+        raise CheckpointError(_layout_message(ckpt, describe_problems(missing, unexpected, bad), arch))
+    bad_dtype = [k for k, v in enc.items() if not v.is_floating_point()]
+    if bad_dtype:
+        raise CheckpointError(f"{ckpt.path}: tensors must be floating point, found {enc[bad_dtype[0]].dtype} "
+                              f"in {bad_dtype[:3]}")
+    check_pos_embed(enc["pos_embed"], arch, where=str(ckpt.path))
+    return enc, arch
+
+
+def check_pos_embed(stored: torch.Tensor, arch: ArchConfig, where: str = "checkpoint",
+                    key: str = "pos_embed", dim: Optional[int] = None) -> None:
+    table = sincos_pos_table(*arch.grid_size, dim or arch.embed_dim)
+    diff = (stored.detach().float().cpu() - table).abs().max().item()
+    if not diff <= POS_EMBED_ATOL:  # also catches NaN
+        raise CheckpointError(
+            f"{where}: '{key}' is not STP's fixed 2-D sin-cos table (max abs difference {diff:.3g}). "
+            "STP, like MAE, never learns this table, so the file is probably a different kind of ViT "
+            "(e.g. a supervised timm model). Use the authors' STP files or stp_hub's converted format."
+        )
+
+
+def _layout_message(ckpt: Checkpoint, problems: str, arch: Optional[ArchConfig]) -> str:
+    n = len(ckpt.state_dict)
+    shape = (f"ViT with embed_dim={arch.embed_dim}, depth={arch.depth}, patch={arch.patch_size}"
+             if arch else "an STP ViT")
+    return (f"{ckpt.path} does not match the STP encoder layout expected for {shape} "
+            f"(container '{ckpt.container}', {n} tensors): {problems}. Expected the published key layout "
+            "(encoder: cls_token, pos_embed, patch_embed.proj.*, blocks.N.*, norm.*; the full files add "
+            "decoder_* and mask_token). If this is another architecture, pass arch=... or use the matching "
+            "model name.")
+
+
+def check_full_layout(ckpt: Checkpoint, arch: ArchConfig, dec: DecoderConfig = DecoderConfig()) -> None:
+    """Strict check of encoder + both decoders (the 434-tensor layout) for pre-training."""
+    missing, unexpected, bad = layout_problems(ckpt.state_dict, full_layout(arch, dec))
+    if missing or unexpected or bad:
+        raise CheckpointError(
+            f"{ckpt.path} does not match the full STP pre-training layout ({len(ckpt.state_dict)} tensors, "
+            f"container '{ckpt.container}'): {describe_problems(missing, unexpected, bad)}. Post-pre-training "
+            "needs a file with both decoders (stp_vitb.pth or the training checkpoint), not the encoder-only file."
+        )
+
+
+# ---------------------------------------------------------------------------- writing
+def atomic_write_bytes(path: Path, data: bytes) -> None:
+    """Write ``data`` to ``path`` via a temp file in the same folder and an atomic rename."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def save_safetensors_atomic(sd: Mapping[str, torch.Tensor], path: Path,
+                            metadata: Optional[Mapping[str, str]] = None) -> None:
+    from safetensors.torch import save_file
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    try:
+        save_file({k: v.detach().contiguous() for k, v in sd.items()}, str(tmp),
+                  metadata=dict(metadata or {}))
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def safetensors_metadata(arch: ArchConfig, data_config: DataConfig, **extra: Any) -> Dict[str, str]:
+    meta = {"format": "pt", "stp_hub_format": str(FORMAT_VERSION), "layout": "encoder",
+            "arch": json.dumps(arch.to_dict()), "data_config": json.dumps(data_config.to_dict())}
+    meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()})
+    return meta
+
+
+def stp_hub_config(arch: ArchConfig, data_config: DataConfig, *, name: Optional[str],
+                   timm_name: Optional[str], source: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+    """``config.json`` of stp_hub's format; the top-level keys also satisfy timm's hf-hub loader."""
+    return {
+        "architecture": timm_name or "stp_vit_base_patch16",
+        "num_classes": 0,
+        "num_features": arch.embed_dim,
+        "global_pool": "token",
+        "pretrained_cfg": {**data_config.to_timm(), "input_size": list(data_config.to_timm()["input_size"]),
+                           "num_classes": 0, "license": "apache-2.0"},
+        "stp_hub": {
+            "format_version": FORMAT_VERSION,
+            "model_name": name,
+            "arch": arch.to_dict(),
+            "data_config": data_config.to_dict(),
+            "source": dict(source or {}),
+        },
+    }
+
+
+def write_stp_hub_dir(sd: Mapping[str, torch.Tensor], out_dir: PathLike, config: Mapping[str, Any],
+                      metadata: Mapping[str, str], card: Optional[str] = None) -> Path:
+    """Write ``config.json`` + ``model.safetensors`` (+ ``README.md``), each atomically."""
+    out = Path(out_dir)
+    if out.exists() and not out.is_dir():
+        raise FileExistsError(f"{out} exists and is not a directory")
+    out.mkdir(parents=True, exist_ok=True)
+    save_safetensors_atomic(sd, out / WEIGHTS_NAME, metadata)
+    atomic_write_bytes(out / CONFIG_NAME, (json.dumps(config, indent=2) + "\n").encode())
+    if card is not None:
+        atomic_write_bytes(out / "README.md", card.encode())
+    return out

@@ -1,0 +1,236 @@
+"""``stp-hub``: a thin command line over the library (list, info, extract, convert).
+
+Every error path prints one line, ``stp-hub: error: ...``, and exits non-zero; a traceback
+means a bug. ``STP_HUB_DEBUG=1`` shows tracebacks anyway.
+"""
+
+from __future__ import annotations
+
+import argparse
+import glob
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any, Dict, List, Optional, Sequence
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif", ".ppm", ".pgm")
+OUT_FORMATS = (".npy", ".safetensors", ".pt")
+
+
+class CLIError(Exception):
+    """An error whose message is the whole story (no traceback)."""
+
+
+# ---------------------------------------------------------------------------- helpers
+def find_images(inputs: Sequence[str]) -> List[Path]:
+    """Expand files, directories (recursively) and globs into a sorted, de-duplicated list.
+
+    Order: inputs in the order given; within a directory or glob, sorted paths.
+    """
+    out: List[Path] = []
+    seen = set()
+
+    def add(p: Path) -> None:
+        key = os.path.realpath(p)
+        if key not in seen:
+            seen.add(key)
+            out.append(p)
+
+    for item in inputs:
+        p = Path(item).expanduser()
+        if p.is_dir():
+            found = sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS)
+            if not found:
+                raise CLIError(f"no images ({', '.join(IMAGE_EXTENSIONS[:4])}, ...) found under {p}")
+            for q in found:
+                add(q)
+        elif p.is_file():
+            add(p)
+        elif any(c in item for c in "*?["):
+            matches = sorted(Path(m) for m in glob.glob(os.path.expanduser(item), recursive=True))
+            files = [m for m in matches if m.is_file()]
+            if not files:
+                raise CLIError(f"the pattern {item!r} matches no files")
+            for q in files:
+                add(q)
+        else:
+            raise CLIError(f"input {item!r} does not exist")
+    return out
+
+
+def _sidecar(out: Path) -> Path:
+    return out.with_name(out.name + ".json")
+
+
+def write_features(out: Path, feats: Any, files: Sequence[str], meta: Dict[str, Any]) -> List[Path]:
+    """Write features (+ the file order) atomically in the format named by the suffix."""
+    import numpy as np
+    import torch
+
+    from .checkpoints import atomic_write_bytes, save_safetensors_atomic
+
+    suffix = out.suffix.lower()
+    record = {**meta, "files": list(files), "shape": list(feats.shape)}
+    written = [out]
+    if suffix == ".npy":
+        import io
+
+        buf = io.BytesIO()
+        np.save(buf, feats.numpy())
+        atomic_write_bytes(out, buf.getvalue())
+        atomic_write_bytes(_sidecar(out), (json.dumps(record, indent=1) + "\n").encode())
+        written.append(_sidecar(out))
+    elif suffix == ".safetensors":
+        save_safetensors_atomic({"features": feats}, out,
+                                {"files": json.dumps(list(files)), **{k: json.dumps(v) for k, v in meta.items()}})
+    elif suffix == ".pt":
+        import io
+
+        buf = io.BytesIO()
+        torch.save({"features": feats, **record}, buf)
+        atomic_write_bytes(out, buf.getvalue())
+    else:  # guarded by the caller
+        raise CLIError(f"unknown output format {suffix!r}")
+    return written
+
+
+# ---------------------------------------------------------------------------- commands
+def cmd_list(args: argparse.Namespace) -> int:
+    from .registry import get_variant, list_models
+
+    for name in list_models():
+        v = get_variant(name)
+        flag = "weights" if v.has_weights else "no weights"
+        print(f"{name:10s} {flag:10s} {v.description}")
+    return 0
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from .loader import variant_summary
+    from .registry import get_variant
+
+    print(json.dumps(variant_summary(get_variant(args.name)), indent=2))
+    return 0
+
+
+def _load_kwargs(args: argparse.Namespace) -> Dict[str, Any]:
+    return {"revision": args.revision, "repo_id": args.repo_id,
+            "local_files_only": True if args.offline else None}
+
+
+def cmd_extract(args: argparse.Namespace) -> int:
+    import torch
+
+    from .loader import load_stp
+    from .transforms import load_image
+
+    out = Path(args.out)
+    if out.suffix.lower() not in OUT_FORMATS:
+        raise CLIError(f"--out must end in {', '.join(OUT_FORMATS)}, got {out.name!r}")
+    targets = [out] + ([_sidecar(out)] if out.suffix.lower() == ".npy" else [])
+    existing = [str(t) for t in targets if t.exists()]
+    if existing and not args.force:
+        raise CLIError(f"{existing[0]} already exists; pass --force to overwrite it")
+    if args.batch_size < 1:
+        raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
+    files = find_images(args.inputs)
+    enc = load_stp(args.model, device=args.device, dtype=args.dtype, **_load_kwargs(args))
+
+    from tqdm.auto import tqdm
+
+    feats = []
+    bar = tqdm(total=len(files), desc="extract", unit="img", disable=args.quiet or None)
+    try:
+        for i in range(0, len(files), args.batch_size):
+            chunk = files[i:i + args.batch_size]
+            feats.append(enc.extract([load_image(f) for f in chunk], batch_size=args.batch_size))
+            bar.update(len(chunk))
+    finally:
+        bar.close()
+    result = torch.cat(feats, 0)
+    meta = {"model": args.model, "identity": enc.source_info.get("identity", ""),
+            "data_config": enc.data_config.to_dict(), "dtype": str(enc.dtype).replace("torch.", "")}
+    written = write_features(out, result, [str(f) for f in files], meta)
+    if not args.quiet:
+        print(f"wrote {tuple(result.shape)} features of {len(files)} images to "
+              f"{', '.join(str(w) for w in written)}", file=sys.stderr)
+    return 0
+
+
+def cmd_convert(args: argparse.Namespace) -> int:
+    from .loader import convert
+
+    dst = convert(args.src, args.dst, overwrite=args.force, **_load_kwargs(args))
+    print(f"wrote stp_hub format to {dst} (config.json + model.safetensors)")
+    return 0
+
+
+# ---------------------------------------------------------------------------- parser
+def _add_source_opts(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--revision", default=None, help="hub revision (default: main, or STP_HUB_REVISION)")
+    p.add_argument("--repo-id", default=None, help="hub repo holding the weights (or STP_HUB_REPO_ID)")
+    p.add_argument("--offline", action="store_true", help="use only cached files (like HF_HUB_OFFLINE=1)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="stp-hub", description="STP visual encoders for robot learning.")
+    parser.add_argument("--version", action="version", version=_version())
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    p = sub.add_parser("list", help="list model names")
+    p.set_defaults(func=cmd_list)
+
+    p = sub.add_parser("info", help="sources, data config and parameter count of a model")
+    p.add_argument("name")
+    p.set_defaults(func=cmd_info)
+
+    p = sub.add_parser("extract", help="[CLS] features of image files")
+    p.add_argument("inputs", nargs="+", help="image files, directories (searched recursively) or globs")
+    p.add_argument("--model", default="vit-b16", help="model name, checkpoint path or hf-hub:owner/repo")
+    p.add_argument("--out", required=True, help="output file: .npy (+ .npy.json file list), .safetensors or .pt")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--dtype", default=None, choices=["fp32", "bf16", "fp16"])
+    p.add_argument("--device", default=None)
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_source_opts(p)
+    p.set_defaults(func=cmd_extract)
+
+    p = sub.add_parser("convert", help="convert any published weight file to stp_hub's format")
+    p.add_argument("src", help="a published .pth, state dict, .safetensors, or a model name")
+    p.add_argument("dst", help="output directory (config.json + model.safetensors)")
+    p.add_argument("--force", action="store_true", help="write into a non-empty directory")
+    _add_source_opts(p)
+    p.set_defaults(func=cmd_convert)
+
+    return parser
+
+
+def _version() -> str:
+    from . import __version__
+
+    return f"stp-hub {__version__}"
+
+
+def main(argv: Optional[Sequence[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    from .errors import STPHubError
+
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("stp-hub: interrupted; nothing was written", file=sys.stderr)
+        return 130
+    except (CLIError, STPHubError, ValueError, TypeError, FileExistsError, FileNotFoundError, OSError) as e:
+        if os.environ.get("STP_HUB_DEBUG"):
+            raise
+        msg = " ".join(str(e).split()) or type(e).__name__
+        print(f"stp-hub: error: {msg}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,347 @@
+"""From a source to verified local files: hub downloads, offline rules, stp_hub's own cache.
+
+Downloads go through ``huggingface_hub.hf_hub_download`` and its cache, so ``HF_HUB_OFFLINE``,
+``HF_HOME``, ``local_files_only`` and ``cache_dir`` behave as Hugging Face users expect.
+After a ``.pth`` is first read, a safetensors copy of its encoder is kept in stp_hub's cache
+(``STP_HUB_CACHE``, default ``~/.cache/stp_hub``), keyed by the source file's identity: its
+hub ETag (the sha256 of an LFS file) or the sha256 of a local file. This module knows
+nothing about tensors; ``checkpoints`` writes the files it hands out slots for.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Dict, List, Optional, Sequence, Tuple, Union
+
+from .errors import DownloadVerificationError, WeightsUnavailableError
+from .registry import ENV_REPO_ID, ENV_REVISION, HubSource
+
+logger = logging.getLogger(__name__)
+
+ENV_CACHE = "STP_HUB_CACHE"
+#: ``STP_HUB_VERIFY=full`` re-hashes cached conversions on every load instead of only when
+#: their size or modification time changed.
+ENV_VERIFY = "STP_HUB_VERIFY"
+_SHA256 = re.compile(r"^[0-9a-f]{64}$")
+_HASH_CHUNK = 8 << 20
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+
+@dataclass(frozen=True)
+class ResolvedFile:
+    """A local weight file plus where it came from and a stable identity for caching."""
+
+    path: Path
+    identity: str  # "sha256:<hex>" or "etag:<etag>"
+    repo_id: Optional[str] = None
+    filename: Optional[str] = None
+    revision: Optional[str] = None
+
+    @property
+    def from_hub(self) -> bool:
+        return self.repo_id is not None
+
+    def describe(self) -> str:
+        if self.from_hub:
+            return f"{self.repo_id}@{self.revision}/{self.filename}"
+        return str(self.path)
+
+
+def stp_cache_dir(cache_dir: Optional[PathLike] = None) -> Path:
+    """stp_hub's own cache (converted safetensors, hash memo); not the Hugging Face cache."""
+    if cache_dir is not None:
+        return Path(cache_dir)
+    if os.environ.get(ENV_CACHE):
+        return Path(os.environ[ENV_CACHE])
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "stp_hub"
+
+
+def hf_offline(local_files_only: Optional[bool] = None) -> bool:
+    if local_files_only:
+        return True
+    from huggingface_hub import constants
+
+    return bool(constants.HF_HUB_OFFLINE)
+
+
+def hf_cache_location(cache_dir: Optional[PathLike] = None) -> str:
+    from huggingface_hub import constants
+
+    return str(cache_dir or constants.HF_HUB_CACHE)
+
+
+# ---------------------------------------------------------------------------- hashing
+_memo_lock = threading.Lock()
+
+
+def _stat_key(path: Path) -> str:
+    st = path.stat()
+    return f"{st.st_size}:{st.st_mtime_ns}:{st.st_ino}"
+
+
+def sha256_file(path: PathLike) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        while True:
+            chunk = f.read(_HASH_CHUNK)
+            if not chunk:
+                break
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def content_sha256(path: PathLike, cache_dir: Optional[PathLike] = None) -> str:
+    """sha256 of a file, memoised by (size, mtime, inode) so a 1.75 GB file is hashed once."""
+    path = Path(path).resolve()
+    memo_file = stp_cache_dir(cache_dir) / "hashes.json"
+    key = f"{path}|{_stat_key(path)}"
+    with _memo_lock:
+        memo = _read_json(memo_file)
+        if key in memo:
+            return memo[key]
+    digest = sha256_file(path)
+    with _memo_lock:
+        memo = _read_json(memo_file)
+        memo[key] = digest
+        _write_json_atomic(memo_file, dict(list(memo.items())[-512:]))
+    return digest
+
+
+def _read_json(path: Path) -> Dict:
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return {}
+
+
+def _write_json_atomic(path: Path, data: Dict) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        tmp.write_text(json.dumps(data, indent=1))
+        os.replace(tmp, path)
+    except OSError as e:  # a read-only cache must not break loading
+        logger.debug("could not write %s: %s", path, e)
+
+
+def local_identity(path: PathLike, cache_dir: Optional[PathLike] = None) -> str:
+    """Identity of a local file: its hub ETag if it sits in a Hugging Face cache, else sha256."""
+    etag = hub_blob_etag(Path(path))
+    return f"etag:{etag}" if etag else f"sha256:{content_sha256(path, cache_dir)}"
+
+
+def hub_blob_etag(path: Path) -> Optional[str]:
+    """The ETag of a file in the Hugging Face cache: its blob is named after it."""
+    try:
+        real = Path(os.path.realpath(path))
+    except OSError:
+        return None
+    if real.parent.name == "blobs" and path != real and "snapshots" in path.parts:
+        return real.name
+    return None
+
+
+# ---------------------------------------------------------------------------- hub downloads
+def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
+                    local_files_only: Optional[bool] = None, token: Union[str, bool, None] = None,
+                    what: str = "the pretrained weights") -> ResolvedFile:
+    """Download (or find cached) the first available file of ``source.filenames``.
+
+    The encoder-only file is tried first and the full file is the fallback, online and
+    offline alike. Raises :class:`WeightsUnavailableError` with one readable paragraph.
+    """
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import (EntryNotFoundError, HfHubHTTPError, LocalEntryNotFoundError,
+                                        RepositoryNotFoundError, RevisionNotFoundError)
+
+    offline = hf_offline(local_files_only)
+    tried: List[Tuple[str, str]] = []
+    for filename in source.filenames:
+        try:
+            path = hf_hub_download(source.repo_id, filename, revision=source.revision, cache_dir=cache_dir,
+                                   local_files_only=bool(local_files_only), token=token)
+        except LocalEntryNotFoundError as e:
+            tried.append((filename, "not in the local cache" if offline else f"not cached, and {_reason(e)}"))
+            continue
+        except EntryNotFoundError:
+            tried.append((filename, "not in the repository"))
+            continue
+        except RevisionNotFoundError:
+            raise WeightsUnavailableError(
+                f"revision {source.revision!r} does not exist in {source.repo_id}. Pass revision='main' "
+                f"(or unset {ENV_REVISION})."
+            ) from None
+        except RepositoryNotFoundError:
+            raise WeightsUnavailableError(
+                f"the hub repository {source.repo_id!r} was not found (or is private). The STP authors "
+                f"have used more than one repo id: pass repo_id='owner/name' or set {ENV_REPO_ID}, or load "
+                "a local file with load_stp('/path/to/stp_vitb_encoder.pth')."
+            ) from None
+        except HfHubHTTPError as e:
+            raise WeightsUnavailableError(f"downloading {filename} from {source.repo_id} failed: "
+                                          f"{str(e).splitlines()[0]}") from None
+        path = Path(path)
+        etag = hub_blob_etag(path)
+        identity = f"etag:{etag}" if etag else f"sha256:{content_sha256(path)}"
+        return ResolvedFile(path, identity, source.repo_id, filename, source.revision)
+    raise WeightsUnavailableError(unavailable_paragraph(source, tried, offline, cache_dir, what))
+
+
+def _reason(e: BaseException) -> str:
+    text = str(e).strip().splitlines()
+    return "the hub could not be reached" if not text else f"the hub could not be reached ({text[0][:160]})"
+
+
+def unavailable_paragraph(source: HubSource, tried: Sequence[Tuple[str, str]], offline: bool,
+                          cache_dir: Optional[PathLike], what: str) -> str:
+    looked = "; ".join(f"{name} ({why})" for name, why in tried)
+    if offline:
+        mode = ("downloading is switched off (HF_HUB_OFFLINE=1 or local_files_only=True) and "
+                "they are not in the local cache")
+        fix_online = "run once with network access (unset HF_HUB_OFFLINE) so the files are cached"
+    elif tried and all(why == "not in the repository" for _, why in tried):
+        mode = "the repository exists but holds none of the expected files"
+        fix_online = "check the repo id and revision"
+    else:
+        mode = "they are not in the local cache and the hub could not be reached"
+        fix_online = "connect to the network and retry"
+    return (
+        f"Could not load {what}: {mode}. Looked for {source.repo_id}@{source.revision}: {looked}, "
+        f"in the Hugging Face cache at {hf_cache_location(cache_dir)}. To fix it, {fix_online}; or pass a "
+        "local file you already have, e.g. load_stp('/path/to/stp_vitb_encoder.pth') (any published .pth, "
+        "a .safetensors file or a folder written by stp-hub convert); or, if the weights live in another "
+        f"repository, pass repo_id='owner/name' or set {ENV_REPO_ID}."
+    )
+
+
+def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Optional[str] = None,
+                     cache_dir: Optional[PathLike] = None, local_files_only: Optional[bool] = None,
+                     token: Union[str, bool, None] = None, optional: Sequence[str] = ()) -> Dict[str, Path]:
+    """Download a set of files of one repo (``hf-hub:owner/repo`` sources); all or nothing."""
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
+
+    out: Dict[str, Path] = {}
+    source = HubSource(repo_id, tuple(filenames), revision or "main")
+    for name in list(filenames) + list(optional):
+        try:
+            out[name] = Path(hf_hub_download(repo_id, name, revision=source.revision, cache_dir=cache_dir,
+                                             local_files_only=bool(local_files_only), token=token))
+        except LocalEntryNotFoundError as e:
+            if name in optional:
+                continue
+            offline = hf_offline(local_files_only)
+            why = "not in the local cache" if offline else f"not cached, and {_reason(e)}"
+            raise WeightsUnavailableError(unavailable_paragraph(source, [(name, why)], offline, cache_dir,
+                                                                f"hf-hub:{repo_id}")) from None
+        except EntryNotFoundError:
+            if name in optional:
+                continue
+            raise WeightsUnavailableError(
+                f"hf-hub:{repo_id} has no {name}: an 'hf-hub:' source must be a repository in stp_hub's "
+                "format (config.json + model.safetensors, as written by stp_hub.save_pretrained). For the "
+                "authors' .pth files use the model name, e.g. load_stp('vit-b16', repo_id=...)."
+            ) from None
+    return out
+
+
+def verify_download(rf: ResolvedFile) -> None:
+    """Check a hub file's content against its ETag when the ETag is a sha256 (LFS files).
+
+    huggingface_hub checks the size but not the content; a corrupt or substituted file is
+    evicted from the cache here so that the next call downloads it afresh.
+    """
+    if not rf.from_hub or not rf.identity.startswith("etag:"):
+        return
+    etag = rf.identity.split(":", 1)[1]
+    if not _SHA256.match(etag):
+        return
+    actual = content_sha256(rf.path)
+    if actual != etag:
+        evict_hub_file(rf)
+        raise DownloadVerificationError(
+            f"the downloaded {rf.describe()} is corrupt: its sha256 is {actual[:16]}..., but the hub announced "
+            f"{etag[:16]}.... The bad copy was removed from the cache; run again to download it afresh."
+        )
+
+
+def evict_hub_file(rf: ResolvedFile) -> None:
+    """Remove a file (snapshot link and blob) from the Hugging Face cache."""
+    real = Path(os.path.realpath(rf.path))
+    for p in {rf.path, real}:
+        try:
+            os.unlink(p)
+        except OSError:
+            pass
+    logger.warning("removed %s from the Hugging Face cache", rf.describe())
+
+
+# ---------------------------------------------------------------------------- converted cache
+class ConvertedCache:
+    """Safetensors copies of published ``.pth`` encoders, keyed by the source's identity.
+
+    Each entry is ``converted/<key>/model.safetensors`` plus ``entry.json`` with the file's
+    sha256 and size. An entry is verified before it is handed out: size always, the content
+    hash whenever the file's stat changed since it was last verified (every time with
+    ``STP_HUB_VERIFY=full``). A bad entry is deleted, never served.
+    """
+
+    FILE = "model.safetensors"
+    ENTRY = "entry.json"
+
+    def __init__(self, root: Optional[PathLike] = None) -> None:
+        self.root = stp_cache_dir(root) / "converted"
+
+    def _dir(self, identity: str) -> Path:
+        return self.root / hashlib.sha256(identity.encode()).hexdigest()[:32]
+
+    def slot(self, identity: str) -> Path:
+        """Where a new conversion should be written (then call :meth:`commit`)."""
+        return self._dir(identity) / self.FILE
+
+    def lookup(self, identity: str) -> Optional[Path]:
+        d = self._dir(identity)
+        path, entry_file = d / self.FILE, d / self.ENTRY
+        entry = _read_json(entry_file)
+        if not path.is_file() or entry.get("identity") != identity:
+            return None
+        try:
+            if path.stat().st_size != entry.get("size"):
+                raise ValueError("size changed")
+            full = os.environ.get(ENV_VERIFY, "").lower() == "full"
+            if full or entry.get("verified_stat") != _stat_key(path):
+                if sha256_file(path) != entry.get("sha256"):
+                    raise ValueError("content hash changed")
+                entry["verified_stat"] = _stat_key(path)
+                _write_json_atomic(entry_file, entry)
+        except (OSError, ValueError) as e:
+            logger.warning("discarding the corrupt cached conversion %s (%s); it will be rebuilt", path, e)
+            self.discard(identity)
+            return None
+        return path
+
+    def commit(self, identity: str, source: str) -> Path:
+        """Record a freshly written :meth:`slot` file (hash + size) so later loads trust it."""
+        d = self._dir(identity)
+        path = d / self.FILE
+        entry = {"identity": identity, "source": source, "size": path.stat().st_size,
+                 "sha256": sha256_file(path), "verified_stat": _stat_key(path)}
+        _write_json_atomic(d / self.ENTRY, entry)
+        return path
+
+    def discard(self, identity: str) -> None:
+        d = self._dir(identity)
+        for name in (self.ENTRY, self.FILE):
+            try:
+                (d / name).unlink()
+            except OSError:
+                pass

@@ -1,0 +1,224 @@
+"""Raw images of any common kind to the encoder's normalised float batch.
+
+Every input kind takes one path: it becomes a uint8 (or [0, 1] float) ``(N, C, H, W)``
+tensor, is resized batched on tensors (bicubic with antialias, as PIL does), and is then
+normalised in one fused multiply-add. So a PIL image, a numpy array and a tensor of the
+same pixels give the same features.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Iterator, List, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+
+from .registry import DataConfig
+
+ImageInput = Any  # PIL.Image | list[PIL.Image] | np.ndarray | torch.Tensor | list of arrays/tensors
+_CHANNELS = (1, 2, 3, 4)  # gray, gray+alpha, RGB, RGBA
+#: Float images must lie in [0, 1]; a little slack admits values from earlier resampling.
+FLOAT_RANGE_SLACK = 1e-2
+
+
+def _is_pil(x: Any) -> bool:
+    return type(x).__module__.startswith("PIL.") and hasattr(x, "convert") and hasattr(x, "size")
+
+
+def _pil_to_chw(img: Any) -> torch.Tensor:
+    if img.mode != "RGB":
+        img = img.convert("RGB")  # palette, gray, RGBA (alpha dropped), CMYK, 16-bit
+    arr = np.asarray(img, dtype=np.uint8)
+    return torch.from_numpy(arr.copy()).permute(2, 0, 1)
+
+
+def _array_to_tensor(x: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
+    if isinstance(x, np.ndarray):
+        if x.dtype in (np.uint8, np.float16, np.float32, np.float64):
+            return torch.from_numpy(np.ascontiguousarray(x))
+        raise ValueError(f"unsupported image dtype {x.dtype}: use uint8 (0-255) or float in [0, 1]")
+    if x.dtype == torch.uint8 or x.is_floating_point():
+        return x
+    raise ValueError(f"unsupported image dtype {x.dtype}: use torch.uint8 (0-255) or a float tensor in [0, 1]")
+
+
+def _to_nchw(t: torch.Tensor, channels_last_first: bool) -> torch.Tensor:
+    """Interpret a 2-D/3-D/4-D array as images and return ``(N, C, H, W)``.
+
+    ``channels_last_first`` says which layout wins when both readings are possible
+    (numpy arrays are usually HWC, torch tensors CHW).
+    """
+    shape = tuple(t.shape)
+    if t.ndim == 2:
+        return t[None, None]
+    if t.ndim == 3:
+        first, last = shape[0] in _CHANNELS, shape[-1] in _CHANNELS
+        if last and (channels_last_first or not first):
+            return t.permute(2, 0, 1)[None]
+        if first:
+            return t[None]
+        raise ValueError(f"cannot read an image of shape {shape}: expected HWC or CHW with 1, 3 or 4 channels "
+                         "(for a batch of grayscale images add a channel axis, e.g. x[..., None])")
+    if t.ndim == 4:
+        first, last = shape[1] in _CHANNELS, shape[-1] in _CHANNELS
+        if last and (channels_last_first or not first):
+            return t.permute(0, 3, 1, 2)
+        if first:
+            return t
+        raise ValueError(f"cannot read a batch of shape {shape}: expected NHWC or NCHW with 1, 3 or 4 channels")
+    raise ValueError(f"expected an image (HW, HWC, CHW) or a batch (NHWC, NCHW), got {t.ndim}-D shape {shape}")
+
+
+def _fix_channels(x: torch.Tensor) -> torch.Tensor:
+    c = x.shape[1]
+    if c == 3:
+        return x
+    if c == 4:
+        return x[:, :3]  # drop alpha, as PIL's convert("RGB") does
+    if c in (1, 2):
+        return x[:, :1].expand(-1, 3, -1, -1)
+    raise ValueError(f"expected 1, 3 or 4 channels, got {c}")
+
+
+def _check_values(x: torch.Tensor) -> None:
+    if x.is_floating_point():
+        if not torch.isfinite(x).all():
+            raise ValueError("images contain NaN or infinite values")
+        lo, hi = x.min().item(), x.max().item()
+        if lo < -FLOAT_RANGE_SLACK or hi > 1 + FLOAT_RANGE_SLACK:
+            hint = " (looks like 0-255: pass uint8, or divide by 255)" if hi > 2 else ""
+            raise ValueError(f"float images must be in [0, 1], got values in [{lo:.3g}, {hi:.3g}]{hint}")
+
+
+class Preprocessor:
+    """Resize and normalise images per a :class:`DataConfig`. Batched, on tensors."""
+
+    def __init__(self, data_config: DataConfig = DataConfig()) -> None:
+        self.cfg = data_config
+        mean = torch.tensor(data_config.mean, dtype=torch.float32).view(1, 3, 1, 1)
+        std = torch.tensor(data_config.std, dtype=torch.float32).view(1, 3, 1, 1)
+        self._inv_std = 1.0 / std
+        self._mean_over_std = mean / std
+
+    # -------------------------------------------------------------- parsing
+    def as_images(self, images: ImageInput) -> Union[torch.Tensor, List[torch.Tensor]]:
+        """One ``(N, 3, H, W)`` tensor, or a list of ``(1, 3, H, W)`` tensors of different sizes.
+
+        Values stay uint8 or [0, 1] floats; they are checked, not rescaled.
+        """
+        if _is_pil(images):
+            images = [images]
+        if isinstance(images, (list, tuple)):
+            if not images:
+                raise ValueError("empty batch: expected at least one image")
+            parts = [self._one(img, i) for i, img in enumerate(images)]
+            if any(p.is_floating_point() for p in parts):
+                parts = [p.float() / 255 if p.dtype == torch.uint8 else p for p in parts]
+            if len({tuple(p.shape[-2:]) for p in parts}) == 1:
+                return torch.cat(parts, 0)
+            return parts
+        if isinstance(images, (np.ndarray, torch.Tensor)):
+            t = _array_to_tensor(images)
+            x = _fix_channels(_to_nchw(t, channels_last_first=isinstance(images, np.ndarray)))
+            if x.shape[0] == 0 or x.shape[-1] == 0 or x.shape[-2] == 0:
+                raise ValueError(f"empty batch or zero-sized image: shape {tuple(images.shape)}")
+            _check_values(x)
+            return x
+        raise TypeError(f"unsupported image input {type(images).__name__}: pass a PIL image, a list of them, "
+                        "a numpy array or a torch tensor")
+
+    def _one(self, img: Any, i: int) -> torch.Tensor:
+        if _is_pil(img):
+            return _pil_to_chw(img)[None]
+        if isinstance(img, (np.ndarray, torch.Tensor)):
+            if img.ndim not in (2, 3):
+                raise ValueError(f"item {i} of the list has shape {tuple(img.shape)}: list items must be single "
+                                 "images (HW, HWC or CHW); pass a batch as one array instead")
+            x = _fix_channels(_to_nchw(_array_to_tensor(img), channels_last_first=isinstance(img, np.ndarray)))
+            _check_values(x)
+            return x
+        raise TypeError(f"item {i} of the list is a {type(img).__name__}, not an image")
+
+    # -------------------------------------------------------------- resizing
+    def resize(self, x: torch.Tensor) -> torch.Tensor:
+        """Resize ``(N, 3, H, W)`` to the data config's input size (squash or centre crop)."""
+        th, tw = self.cfg.input_size
+        h, w = x.shape[-2:]
+        if self.cfg.resize_mode == "center_crop":
+            short = round(min(th, tw) / self.cfg.crop_pct)
+            scale = short / min(h, w)
+            rh, rw = max(th, round(h * scale)), max(tw, round(w * scale))
+            x = self._interp(x, (rh, rw))
+            top, left = (rh - th) // 2, (rw - tw) // 2
+            return x[..., top:top + th, left:left + tw]
+        return self._interp(x, (th, tw))
+
+    def _interp(self, x: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
+        if tuple(x.shape[-2:]) == tuple(size):
+            return x
+        mode = self.cfg.interpolation
+        kw = {} if mode == "nearest" else {"antialias": True, "align_corners": False}
+        if x.dtype == torch.uint8 and x.device.type == "cpu" and mode != "nearest":
+            # uint8 antialiased resampling has a fast (and saturating) CPU kernel in channels-last
+            y = F.interpolate(x.contiguous(memory_format=torch.channels_last), size=size, mode=mode, **kw)
+            return y.contiguous()
+        src = x if x.is_floating_point() else x.float()
+        y = F.interpolate(src, size=size, mode=mode, **kw)
+        if x.dtype == torch.uint8:
+            return y.round_().clamp_(0, 255).to(torch.uint8)
+        return y.clamp_(0.0, 1.0)
+
+    # -------------------------------------------------------------- normalising
+    def normalise(self, x: torch.Tensor, device: Union[str, torch.device, None] = None,
+                  dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """uint8 or [0, 1] float at the input size -> ``(x/255 - mean)/std`` in ``dtype``."""
+        if device is not None:
+            x = x.to(device, non_blocking=True)
+        scale = self._inv_std.to(x.device)
+        if x.dtype == torch.uint8:
+            scale = scale / 255.0
+        y = torch.addcmul(-self._mean_over_std.to(x.device), x.to(torch.float32), scale)
+        return y.to(dtype)
+
+    def batches(self, images: ImageInput, batch_size: int, device: Union[str, torch.device, None] = None,
+                dtype: torch.dtype = torch.float32) -> Iterator[torch.Tensor]:
+        """Yield normalised ``(B, 3, H, W)`` batches; resizing happens per batch."""
+        parsed = self.as_images(images)
+        if isinstance(parsed, torch.Tensor):
+            for i in range(0, parsed.shape[0], batch_size):
+                yield self.normalise(self.resize(parsed[i:i + batch_size]), device, dtype)
+        else:
+            for i in range(0, len(parsed), batch_size):
+                chunk = torch.cat([self.resize(p) for p in parsed[i:i + batch_size]], 0)
+                yield self.normalise(chunk, device, dtype)
+
+    def num_images(self, images: ImageInput) -> int:
+        parsed = self.as_images(images)
+        return parsed.shape[0] if isinstance(parsed, torch.Tensor) else len(parsed)
+
+    def __call__(self, images: ImageInput, device: Union[str, torch.device, None] = None,
+                 dtype: torch.dtype = torch.float32) -> torch.Tensor:
+        """All images as one normalised batch."""
+        return torch.cat(list(self.batches(images, 1 << 30, device, dtype)), 0)
+
+
+def preprocess(images: ImageInput, data_config: Optional[DataConfig] = None, *,
+               device: Union[str, torch.device, None] = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Functional form of :class:`Preprocessor` with the published data config by default."""
+    return Preprocessor(data_config or DataConfig())(images, device=device, dtype=dtype)
+
+
+def load_image(path: Union[str, "os.PathLike[str]"]) -> Any:
+    """Open an image file as RGB PIL with a clear error for unreadable files."""
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            im.load()
+            return im.convert("RGB")
+    except (UnidentifiedImageError, OSError) as e:
+        raise ValueError(f"cannot read image {path}: {e}") from None
+
+__all__: Sequence[str] = ("Preprocessor", "preprocess", "load_image")
