@@ -1,0 +1,46 @@
+"""Shared fixtures. Checkpoints are random-valued but in the exact published layout."""
+
+from __future__ import annotations
+
+import os
+import sys
+from pathlib import Path
+
+import pytest
+
+sys.path.insert(0, str(Path(__file__).parent))
+
+from _published import random_state_dict, write_all_containers  # noqa: E402
+
+
+@pytest.fixture(autouse=True)
+def _isolated_stp_cache(tmp_path, monkeypatch):
+    """Never touch the user's stp_hub cache; every test gets its own."""
+    monkeypatch.setenv("STP_HUB_CACHE", str(tmp_path / "stp_cache"))
+    for var in ("STP_HUB_REPO_ID", "STP_HUB_REVISION", "STP_HUB_VERIFY"):
+        monkeypatch.delenv(var, raising=False)
+
+
+@pytest.fixture(scope="session")
+def vitb_sd():
+    """A random ViT-B/16 full (434-tensor) state dict, seed 0."""
+    return random_state_dict("full", seed=0)
+
+
+@pytest.fixture(scope="session")
+def vitb_files(tmp_path_factory, vitb_sd):
+    """``vitb_sd`` written in every published container (training ckpt, stp_vitb.pth, ...)."""
+    return write_all_containers(tmp_path_factory.mktemp("vitb_ckpts"), vitb_sd)
+
+
+@pytest.fixture(scope="session")
+def sample_photos():
+    """Real photos bundled with scikit-image (public domain / CC0), as uint8 HWC arrays."""
+    data = pytest.importorskip("skimage.data")
+    return [data.astronaut(), data.coffee(), data.chelsea()]
+
+
+def pytest_report_header(config):
+    import torch
+
+    return f"torch {torch.__version__}, threads {torch.get_num_threads()}, cpus {os.cpu_count()}"
