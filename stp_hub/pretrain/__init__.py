@@ -1,0 +1,40 @@
+"""Pre-training extra of stp_hub: frame-pair data for STP (post-)pre-training.
+
+Needs the ``pretrain`` extra (PyAV for videos). Names are imported on first use, so
+``import stp_hub.pretrain`` stays cheap.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+_LAZY = {
+    "FrameSampling": "stp_hub.pretrain.data",
+    "sample_pair": "stp_hub.pretrain.data",
+    "PairedTransform": "stp_hub.pretrain.data",
+    "PairDataset": "stp_hub.pretrain.data",
+    "VideoFolderDataset": "stp_hub.pretrain.data",
+    "FrameFolderDataset": "stp_hub.pretrain.data",
+    "EgoClipDataset": "stp_hub.pretrain.data",
+    "DemoEpisodeDataset": "stp_hub.pretrain.data",
+    "build_dataset": "stp_hub.pretrain.data",
+    "DatasetUnreadableError": "stp_hub.pretrain.data",
+    "ClipReadError": "stp_hub.pretrain.video",
+    "make_moving_shapes_video": "stp_hub.pretrain.synthetic",
+    "make_moving_shapes_episode": "stp_hub.pretrain.synthetic",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        value = getattr(importlib.import_module(_LAZY[name]), name)
+        globals()[name] = value
+        return value
+    raise AttributeError(f"module 'stp_hub.pretrain' has no attribute {name!r}")
+
+
+def __dir__() -> list:
+    return sorted(set(globals()) | set(_LAZY))
