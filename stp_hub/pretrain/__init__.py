@@ -1,4 +1,4 @@
-"""Pre-training extra of stp_hub: frame-pair data for STP (post-)pre-training.
+"""Pre-training extra of stp_hub: the STP model, frame-pair data and engine for (post-)pre-training.
 
 Needs the ``pretrain`` extra (PyAV for videos). Names are imported on first use, so
 ``import stp_hub.pretrain`` stays cheap.
@@ -23,6 +23,15 @@ _LAZY = {
     "ClipReadError": "stp_hub.pretrain.video",
     "make_moving_shapes_video": "stp_hub.pretrain.synthetic",
     "make_moving_shapes_episode": "stp_hub.pretrain.synthetic",
+    "STPPretrainModel": "stp_hub.pretrain.model",
+    "STPOutput": "stp_hub.pretrain.model",
+    "load_pretrain_model": "stp_hub.pretrain.model",
+    "joint_self_layout": "stp_hub.pretrain.model",
+    "random_masking": "stp_hub.pretrain.masking",
+    "patchify": "stp_hub.pretrain.masking",
+    "unpatchify": "stp_hub.pretrain.masking",
+    "masked_mse": "stp_hub.pretrain.masking",
+    "pixel_target": "stp_hub.pretrain.masking",
 }
 
 __all__ = sorted(_LAZY)
