@@ -1,0 +1,100 @@
+"""Fine-tuning an STP encoder from the published weights.
+
+The paper freezes the encoder; it also reports end-to-end fine-tuning (which overfits in
+few-shot BC unless the learning rate is small). These are the standard tools for doing that
+carefully, as MAE/BEiT fine-tune a ViT:
+
+>>> enc = load_stp("vit-b16").unfreeze()                 # trainable, mode left as it is
+>>> enc.set_grad_checkpointing(True)                      # timm's switch: less activation memory
+>>> groups = param_groups(enc, lr=5e-5, layer_decay=0.75, weight_decay=0.05)
+>>> opt = torch.optim.AdamW(groups + [{"params": head.parameters(), "lr": 1e-3}])
+>>> ...train...
+>>> enc.save_pretrained("my-encoder")                     # stp_hub format; load_stp("my-encoder")
+
+``param_groups`` gives layer-wise learning-rate decay: layer id 0 for ``cls_token`` /
+``pos_embed`` / ``patch_embed``, ``i + 1`` for ``blocks.i``, ``depth + 1`` for the final
+``norm`` (and a head), and ``lr * layer_decay ** (depth + 1 - layer_id)``. Norm weights,
+biases (every 1-D parameter) and tokens get no weight decay. ``pos_embed`` is a fixed buffer
+in stp_hub, so it is never trained at all.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Iterable, List, Optional, Tuple
+
+import torch
+from torch import nn
+
+__all__ = ["layer_id", "param_groups", "set_drop_path"]
+
+#: Parameters of the embedding stem (layer id 0).
+STEM_PREFIXES: Tuple[str, ...] = ("cls_token", "reg_token", "pos_embed", "patch_embed", "norm_pre")
+
+
+def layer_id(name: str, depth: int) -> int:
+    """MAE/BEiT layer id of a parameter name: 0 stem, ``i + 1`` for ``blocks.i``, ``depth + 1`` after."""
+    if name.startswith(STEM_PREFIXES):
+        return 0
+    if name.startswith("blocks."):
+        return int(name.split(".")[1]) + 1
+    return depth + 1  # norm, fc_norm, head
+
+
+def param_groups(enc: nn.Module, lr: float, layer_decay: float = 0.75, weight_decay: float = 0.05, *,
+                 no_weight_decay: Optional[Iterable[str]] = None) -> List[Dict[str, Any]]:
+    """AdamW/SGD parameter groups with layer-wise lr decay and no decay on norms, biases and tokens.
+
+    Each group holds ``params``, ``names`` (parameter names; not torch's own ``param_names``,
+    which would forbid adding unnamed groups), ``lr`` (already scaled), ``lr_scale`` (for
+    schedulers that set ``lr = base_lr * lr_scale`` per step, as MAE's does),
+    ``weight_decay`` and ``layer_id``. Only trainable parameters are included, so call
+    ``enc.unfreeze()`` first (a frozen encoder raises, rather than silently training nothing).
+    ``no_weight_decay`` defaults to the model's ``no_weight_decay()`` (the tokens).
+    """
+    if not 0.0 < layer_decay <= 1.0:
+        raise ValueError(f"layer_decay must be in (0, 1], got {layer_decay}")
+    if lr <= 0:
+        raise ValueError(f"lr must be > 0, got {lr}")
+    blocks = getattr(enc, "blocks", None)
+    if blocks is None:
+        raise TypeError(f"param_groups expects a ViT with .blocks (an STPEncoder), got {type(enc).__name__}")
+    depth = len(blocks)
+    skip = set(no_weight_decay if no_weight_decay is not None else getattr(enc, "no_weight_decay", set)())
+    groups: Dict[Tuple[int, bool], Dict[str, Any]] = {}
+    for name, p in enc.named_parameters():
+        if not p.requires_grad:
+            continue
+        lid = layer_id(name, depth)
+        decay = not (p.ndim <= 1 or name in skip)
+        scale = layer_decay ** (depth + 1 - lid)
+        group = groups.get((lid, decay))
+        if group is None:
+            group = groups[(lid, decay)] = {
+                "params": [], "names": [], "lr": lr * scale, "lr_scale": scale,
+                "weight_decay": weight_decay if decay else 0.0, "layer_id": lid,
+            }
+        group["params"].append(p)
+        group["names"].append(name)
+    if not groups:
+        raise ValueError("the encoder has no trainable parameters (it is frozen, as load_stp returns it): "
+                         "call enc.unfreeze() before building fine-tuning parameter groups")
+    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1]))]
+
+
+def set_drop_path(enc: nn.Module, rate: float) -> nn.Module:
+    """Stochastic depth for fine-tuning, increasing linearly from 0 to ``rate`` over the blocks.
+
+    The same rule timm and MAE use (0.1 for ViT-B fine-tuning). It acts only in train mode,
+    so a frozen encoder (always in eval mode) is unaffected.
+    """
+    from timm.layers import DropPath
+
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"drop path rate must be in [0, 1), got {rate}")
+    blocks = list(enc.blocks)
+    rates = torch.linspace(0, rate, len(blocks)).tolist() if len(blocks) > 1 else [rate]
+    for blk, r in zip(blocks, rates):
+        for name in ("drop_path1", "drop_path2"):
+            # new modules start in train mode: give them the block's mode (eval when frozen)
+            setattr(blk, name, (DropPath(r) if r > 0 else nn.Identity()).train(blk.training))
+    return enc

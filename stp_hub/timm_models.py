@@ -1,0 +1,186 @@
+"""timm registry entries for STP: ``stp_vit_small_patch16``, ``stp_vit_base_patch16``, ``stp_vit_large_patch16``.
+
+``import stp_hub`` registers these as soon as timm is imported (see ``stp_hub/__init__.py``), so
+
+>>> import stp_hub, timm
+>>> m = timm.create_model("stp_vit_base_patch16", pretrained=True, num_classes=0)
+>>> cfg = timm.data.resolve_data_config({}, model=m)      # 224, squash, bicubic, ImageNet mean/std
+>>> t = timm.data.create_transform(**cfg)
+
+gives the published STP encoder and its preprocessing. The weights are not fetched by timm's
+own loader: every entry point routes through :func:`stp_hub.load_stp`, so the same safe loading,
+download verification, converted cache and encoder -> full-file fallback apply, and timm's
+DINOv2 checkpoint filter (which fires on ``mask_token``) never sees the published files.
+
+Decisions:
+
+* The model is always an :class:`~stp_hub.encoder.STPEncoder` (timm's ``VisionTransformer``
+  with STP's exact sin-cos table regenerated for any input size), never timm's plain
+  ``VisionTransformer``, whose learned ``pos_embed`` would be bicubically resampled.
+* ``num_classes=0`` (the pretrained cfg's default) gives the frozen, eval-mode feature
+  extractor that ``load_stp`` gives. ``num_classes=n > 0`` adds timm's ``nn.Linear`` head
+  (via ``reset_classifier``) and returns the model *unfrozen*, because a head means you are
+  fine-tuning. Pass ``frozen=True`` for a linear probe (trainable head, frozen encoder) or
+  ``frozen=False`` to fine-tune a feature extractor.
+* ``drop_path_rate`` (stochastic depth, linearly increasing over blocks as in timm/MAE) and
+  ``drop_rate`` (head dropout) are supported for fine-tuning; ``img_size`` must be the
+  architecture's (any multiple of 16 works at run time anyway); ``features_only`` is not
+  supported: use ``forward_intermediates`` or ``forward_feature_map``.
+* Weight sources, from the resolved pretrained cfg: ``file`` (a local checkpoint or folder,
+  also ``local-dir:``), ``hf-hub:owner/repo`` names (stp_hub's format), otherwise the
+  published repo (``hf_hub_id``, default ``yangjiange/STP``, overridable like ``load_stp``'s
+  ``repo_id``) with its encoder file and the full file as fallback. A named architecture
+  must match the weights; ``hf-hub:`` and ``local-dir:`` models keep the architecture their
+  own config records (``save_pretrained`` of any size is loadable through timm).
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, Dict, Optional, Tuple
+
+from timm.models import generate_default_cfgs, register_model
+
+from .registry import ModelVariant, get_variant
+
+__all__ = ["stp_vit_small_patch16", "stp_vit_base_patch16", "stp_vit_large_patch16", "TIMM_TO_VARIANT"]
+
+#: timm model name -> stp_hub registry name.
+TIMM_TO_VARIANT: Dict[str, str] = {
+    "stp_vit_small_patch16": "vit-s16",
+    "stp_vit_base_patch16": "vit-b16",
+    "stp_vit_large_patch16": "vit-l16",
+}
+
+PAPER_NAME = "Spatiotemporal Predictive Pre-training for Robotic Motor Control"
+
+
+def _cfg(variant: ModelVariant) -> Dict[str, Any]:
+    """A timm pretrained cfg built from the registry, so the two can never disagree."""
+    src = variant.source
+    return {
+        "hf_hub_id": src.repo_id if src else None,
+        "hf_hub_filename": src.filenames[0] if src else None,
+        "num_classes": 0,
+        "license": "apache-2.0",
+        "description": variant.description,
+        "paper_name": PAPER_NAME,
+        "first_conv": "patch_embed.proj",
+        "classifier": "head",
+        **variant.data.to_timm(),
+    }
+
+
+# timm's register_model reads this module-level dict, so it must exist before the entry points.
+default_cfgs = generate_default_cfgs({name: _cfg(get_variant(v)) for name, v in TIMM_TO_VARIANT.items()})
+
+_SUPPORTED_POOL = ("token", None)
+
+
+def _weights_source(cfg: Any, variant: ModelVariant) -> Tuple[str, Dict[str, Any]]:
+    """What to hand ``load_stp`` for a resolved pretrained cfg: ``(name_or_path, kwargs)``."""
+    if cfg.url or cfg.state_dict:
+        raise ValueError(f"{variant.timm_name}: pretrained_cfg 'url'/'state_dict' are not supported; give a local "
+                         "checkpoint with pretrained_cfg_overlay=dict(file='/path/to/stp_vitb_encoder.pth')")
+    if cfg.file:
+        return os.fspath(cfg.file), {}
+    if not cfg.hf_hub_id:  # an architecture without published weights: load_stp says so clearly
+        return variant.name, {}
+    repo, _, revision = str(cfg.hf_hub_id).partition("@")
+    if cfg.source == "hf-hub":  # timm.create_model("hf-hub:owner/repo"): a repo in stp_hub's format
+        return "hf-hub:" + cfg.hf_hub_id, {}
+    published = variant.source.filenames if variant.source else ()
+    if cfg.hf_hub_filename and cfg.hf_hub_filename not in published:
+        raise ValueError(f"{variant.timm_name}: hf_hub_filename {cfg.hf_hub_filename!r} is not one of the published "
+                         f"files {list(published)}; download it and pass pretrained_cfg_overlay=dict(file=path)")
+    kwargs: Dict[str, Any] = {"revision": revision or None}
+    if variant.source is None or repo != variant.source.repo_id:
+        kwargs["repo_id"] = repo  # else leave it to load_stp (STP_HUB_REPO_ID may override)
+    return variant.name, kwargs
+
+
+def _create(timm_name: str, pretrained: bool = False, *, pretrained_cfg: Any = None,
+            pretrained_cfg_overlay: Optional[Dict[str, Any]] = None, cache_dir: Any = None,
+            num_classes: int = 0, frozen: Optional[bool] = None, drop_rate: float = 0.0,
+            drop_path_rate: float = 0.0, global_pool: Optional[str] = None, in_chans: int = 3,
+            img_size: Any = None, dynamic_img_size: bool = True, device: Any = None, dtype: Any = None,
+            pretrained_model_args: Optional[Dict[str, Any]] = None, **kwargs: Any):
+    from timm.models import resolve_pretrained_cfg
+
+    from .encoder import build_encoder, resolve_dtype
+    from .loader import load_stp
+
+    variant = get_variant(TIMM_TO_VARIANT[timm_name])
+    if kwargs.pop("features_only", False):
+        raise ValueError(f"{timm_name} does not support features_only=True; use model.forward_intermediates(x, "
+                         "indices=...) or model.forward_feature_map(x) for per-block or spatial features")
+    if kwargs:
+        raise TypeError(f"{timm_name}() got unsupported arguments {sorted(kwargs)}; supported: num_classes, frozen, "
+                        "drop_rate, drop_path_rate, global_pool='token', device, dtype, cache_dir")
+    if global_pool not in _SUPPORTED_POOL:
+        raise ValueError(f"{timm_name}: global_pool={global_pool!r} is not supported; STP's feature is the [CLS] "
+                         "token ('token'); use forward_tokens / forward_feature_map for other poolings")
+    if in_chans != 3:
+        raise ValueError(f"{timm_name}: in_chans must be 3 (RGB), got {in_chans}")
+    if not dynamic_img_size:
+        raise ValueError(f"{timm_name}: STP encoders always accept any image size that is a multiple of "
+                         f"{variant.arch.patch_size} (the sin-cos table is regenerated); dynamic_img_size=False "
+                         "is not supported")
+    if img_size is not None and tuple(img_size if isinstance(img_size, (tuple, list)) else (img_size,) * 2) != (
+            variant.arch.img_size,) * 2:
+        raise ValueError(f"{timm_name}: img_size is fixed at {variant.arch.img_size} (the stored table's grid); "
+                         f"inputs of any multiple of {variant.arch.patch_size} work at run time without it")
+    if num_classes < 0:
+        raise ValueError(f"num_classes must be >= 0, got {num_classes}")
+
+    cfg = resolve_pretrained_cfg(timm_name, pretrained_cfg=pretrained_cfg,
+                                 pretrained_cfg_overlay=pretrained_cfg_overlay)
+    if pretrained:
+        source, load_kwargs = _weights_source(cfg, variant)
+        enc = load_stp(source, cache_dir=cache_dir, **load_kwargs)
+        # hf-hub:/local-dir: name a saved model whose own config holds the architecture (its
+        # "architecture" key only picks this entry point); a named architecture must match.
+        if enc.arch != variant.arch and cfg.source not in ("hf-hub", "local-dir"):
+            raise ValueError(f"{timm_name} is {variant.name} ({variant.arch}), but the weights at {source} are "
+                             f"{enc.arch}; use the matching timm name or stp_hub.load_stp({source!r})")
+    else:
+        enc = build_encoder(variant.arch, data_config=variant.data, name=variant.name)
+    if num_classes:
+        enc.reset_classifier(num_classes)
+    if drop_rate:
+        enc.head_drop.p = float(drop_rate)
+    if drop_path_rate:
+        from .finetune import set_drop_path
+
+        set_drop_path(enc, drop_path_rate)
+    if frozen is None:
+        frozen = num_classes == 0
+    if frozen:
+        enc.freeze()
+        for p in enc.head.parameters():  # a linear probe: the new head still learns
+            p.requires_grad_(True)
+    else:
+        enc.unfreeze()
+    if device is not None or dtype is not None:
+        enc.to(device=device, dtype=resolve_dtype(dtype))
+    enc.pretrained_cfg = cfg.to_dict()
+    enc.default_cfg = enc.pretrained_cfg  # timm's legacy name
+    return enc
+
+
+@register_model
+def stp_vit_small_patch16(pretrained: bool = False, **kwargs: Any):
+    """ViT-S/16 with STP's fixed sin-cos table (architecture only: the authors published no weights)."""
+    return _create("stp_vit_small_patch16", pretrained, **kwargs)
+
+
+@register_model
+def stp_vit_base_patch16(pretrained: bool = False, **kwargs: Any):
+    """STP ViT-B/16 pre-trained on EgoClip (Ego4D) frame pairs: the authors' published weights."""
+    return _create("stp_vit_base_patch16", pretrained, **kwargs)
+
+
+@register_model
+def stp_vit_large_patch16(pretrained: bool = False, **kwargs: Any):
+    """ViT-L/16 with STP's fixed sin-cos table (architecture only: the authors published no weights)."""
+    return _create("stp_vit_large_patch16", pretrained, **kwargs)
