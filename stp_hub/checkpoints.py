@@ -12,6 +12,7 @@ import argparse
 import json
 import os
 import pickle
+import re
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -61,21 +62,47 @@ def _torch_load(path: Path) -> Any:
         # tensors we touch are paged in.
         return load(mmap=zipfile.is_zipfile(path))
     except pickle.UnpicklingError as e:
+        # torch's message opens with a generic preamble; the offending global is further down.
+        unsafe = _UNSAFE_GLOBAL.search(str(e))
+        if unsafe is None:  # not a refused object but bytes that are no pickle at all
+            raise CheckpointError(
+                f"{path} is not a readable PyTorch checkpoint (its pickle data is invalid: "
+                f"{_weights_unpickler_reason(e)}). It may be truncated or corrupt, or not a checkpoint at "
+                "all: delete it and download it again."
+            ) from None
         raise CheckpointError(
-            f"{path} holds Python objects that are not safe to unpickle ({_first_line(e)}). stp_hub only "
-            "loads tensors, containers and argparse.Namespace. If you trust the file, re-save its state "
-            "dict: torch.save(torch.load(p, weights_only=False)['model'], 'clean.pth')"
+            f"{path} holds Python objects that are not safe to unpickle (it references {unsafe.group(1)}, "
+            "which could run arbitrary code). stp_hub only loads tensors, containers and argparse.Namespace. "
+            "If you trust the file, re-save its state dict: "
+            "torch.save(torch.load(p, weights_only=False)['model'], 'clean.pth')"
         ) from None
-    except (RuntimeError, EOFError, OSError, ValueError, zipfile.BadZipFile, KeyError) as e:
+    except Exception as e:  # noqa: BLE001 -- torch.load on arbitrary bytes raises arbitrary types
+        # (IndexError, KeyError, struct.error, ...); every one means the file is not a checkpoint.
         raise CheckpointError(
             f"{path} is not a readable PyTorch checkpoint ({type(e).__name__}: {_first_line(e)}). It may be "
             "truncated or corrupt: delete it and download it again."
         ) from None
 
 
+_UNSAFE_GLOBAL = re.compile(r"Unsupported global: GLOBAL (\S+)")
+
+
+def _weights_unpickler_reason(e: BaseException) -> str:
+    """The part of torch's weights-only error after its generic preamble."""
+    text = " ".join(str(e).split())
+    _, sep, rest = text.partition("WeightsUnpickler error:")
+    rest = rest.split("Check the documentation")[0].strip() if sep else ""
+    return rest[:200] or _first_line(e)
+
+
 def _first_line(e: BaseException) -> str:
     text = str(e).strip().splitlines()
-    return text[0][:300] if text else type(e).__name__
+    if not text:
+        return type(e).__name__
+    first = text[0]
+    if len(first) > 160:  # torch appends paragraphs of generic advice: keep the first sentence
+        first = first.split(". ")[0]
+    return first[:300]
 
 
 def _is_safetensors(path: Path) -> bool:
@@ -119,13 +146,27 @@ def read_checkpoint(path: PathLike) -> Checkpoint:
         raise CheckpointError(f"no checkpoint at {path}: the path does not exist")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path} is empty (0 bytes): delete it and download or convert it again")
-    if _is_safetensors(path):
+    if path.suffix.lower() == ".safetensors" or _is_safetensors(path):  # torch.load also keys on the suffix
         sd, meta = _load_safetensors(path)
-        arch = ArchConfig.from_dict(json.loads(meta["arch"])) if "arch" in meta else None
-        data = DataConfig.from_dict(json.loads(meta["data_config"])) if "data_config" in meta else None
+        arch = _meta_config(meta, "arch", ArchConfig, path)
+        data = _meta_config(meta, "data_config", DataConfig, path)
         return Checkpoint(strip_wrapper_prefixes(sd), "safetensors", path, meta, arch, data)
     obj = _torch_load(path)
     return _from_container(obj, path)
+
+
+def _meta_config(meta: Mapping[str, str], key: str, cls: Any, path: Path) -> Any:
+    """``ArchConfig``/``DataConfig`` from stp_hub's safetensors metadata; other writers' keys are ignored."""
+    try:
+        value = json.loads(meta[key]) if key in meta else None
+    except ValueError:
+        return None  # e.g. another library's free-text "arch" entry: not ours, infer from shapes
+    if not isinstance(value, dict):
+        return None
+    try:
+        return cls.from_dict(value)
+    except (TypeError, ValueError) as e:
+        raise CheckpointError(f"{path}: its '{key}' metadata is invalid ({e}); re-convert it with stp-hub convert") from None
 
 
 def _from_container(obj: Any, path: Path) -> Checkpoint:
@@ -178,8 +219,8 @@ def _read_stp_hub_dir(path: Path) -> Checkpoint:
     sd, meta = _load_safetensors(weights)
     stp = cfg.get("stp_hub", {})
     arch = ArchConfig.from_dict(stp["arch"]) if "arch" in stp else None
-    if arch is None and "arch" in meta:
-        arch = ArchConfig.from_dict(json.loads(meta["arch"]))
+    if arch is None:
+        arch = _meta_config(meta, "arch", ArchConfig, weights)
     data = DataConfig.from_dict(stp["data_config"]) if "data_config" in stp else None
     return Checkpoint(strip_wrapper_prefixes(sd), "stp_hub", path, {**meta, "config": cfg}, arch, data)
 
@@ -196,9 +237,11 @@ def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None) -> T
         arch = ckpt.arch
     if arch is None:
         try:
-            arch = infer_arch(enc)
+            arch = infer_arch(enc, guess_heads=False)
         except KeyError as e:
             raise CheckpointError(_layout_message(ckpt, e.args[0] if e.args else str(e), None)) from None
+        except ValueError as e:  # attention heads cannot be read off shapes: never guess silently
+            raise CheckpointError(f"{ckpt.path}: {e}") from None
     expected = encoder_layout(arch)
     missing, unexpected, bad = layout_problems(enc, expected)
     unexpected = unexpected + other
@@ -209,14 +252,21 @@ def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None) -> T
         raise CheckpointError(f"{ckpt.path}: tensors must be floating point, found {enc[bad_dtype[0]].dtype} "
                               f"in {bad_dtype[:3]}")
     check_pos_embed(enc["pos_embed"], arch, where=str(ckpt.path))
+    if enc["pos_embed"].dtype != torch.float32:  # a half-precision file holds a rounded copy
+        enc["pos_embed"] = sincos_pos_table(*arch.grid_size, arch.embed_dim)
     return enc, arch
 
 
 def check_pos_embed(stored: torch.Tensor, arch: ArchConfig, where: str = "checkpoint",
                     key: str = "pos_embed", dim: Optional[int] = None) -> None:
     table = sincos_pos_table(*arch.grid_size, dim or arch.embed_dim)
+    atol = POS_EMBED_ATOL
+    if stored.is_floating_point() and stored.dtype != torch.float32:
+        # A bf16/fp16 file holds the table rounded to its precision: compare at that precision.
+        table = table.to(stored.dtype).float()
+        atol = max(atol, torch.finfo(stored.dtype).eps)
     diff = (stored.detach().float().cpu() - table).abs().max().item()
-    if not diff <= POS_EMBED_ATOL:  # also catches NaN
+    if not diff <= atol:  # also catches NaN
         raise CheckpointError(
             f"{where}: '{key}' is not STP's fixed 2-D sin-cos table (max abs difference {diff:.3g}). "
             "STP, like MAE, never learns this table, so the file is probably a different kind of ViT "

@@ -1,4 +1,4 @@
-"""``stp-hub``: a thin command line over the library (list, info, extract, convert).
+"""``stp-hub``: a thin command line over the library (list, info, extract, convert, attention).
 
 Every error path prints one line, ``stp-hub: error: ...``, and exits non-zero; a traceback
 means a bug. ``STP_HUB_DEBUG=1`` shows tracebacks anyway.
@@ -107,10 +107,12 @@ def cmd_list(args: argparse.Namespace) -> int:
 
 
 def cmd_info(args: argparse.Namespace) -> int:
-    from .loader import variant_summary
     from .registry import get_variant
 
-    print(json.dumps(variant_summary(get_variant(args.name)), indent=2))
+    variant = get_variant(args.name)  # an unknown name fails here, before the heavy imports
+    from .loader import variant_summary
+
+    print(json.dumps(variant_summary(variant), indent=2))
     return 0
 
 
@@ -120,11 +122,6 @@ def _load_kwargs(args: argparse.Namespace) -> Dict[str, Any]:
 
 
 def cmd_extract(args: argparse.Namespace) -> int:
-    import torch
-
-    from .loader import load_stp
-    from .transforms import load_image
-
     out = Path(args.out)
     if out.suffix.lower() not in OUT_FORMATS:
         raise CLIError(f"--out must end in {', '.join(OUT_FORMATS)}, got {out.name!r}")
@@ -135,6 +132,11 @@ def cmd_extract(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
         raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
     files = find_images(args.inputs)
+    import torch  # only now: argument and input errors above are reported without the torch import
+
+    from .loader import load_stp
+    from .transforms import load_image
+
     enc = load_stp(args.model, device=args.device, dtype=args.dtype, **_load_kwargs(args))
 
     from tqdm.auto import tqdm
@@ -164,6 +166,58 @@ def cmd_convert(args: argparse.Namespace) -> int:
     dst = convert(args.src, args.dst, overwrite=args.force, **_load_kwargs(args))
     print(f"wrote stp_hub format to {dst} (config.json + model.safetensors)")
     return 0
+
+
+PICTURE_FORMATS = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}
+
+
+def cmd_attention(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    fmt = PICTURE_FORMATS.get(out.suffix.lower())
+    if fmt is None:
+        raise CLIError(f"--out must end in {', '.join(PICTURE_FORMATS)}, got {out.name!r}")
+    if out.exists() and not args.force:
+        raise CLIError(f"{out} already exists; pass --force to overwrite it")
+    if not 0.0 <= args.alpha <= 1.0:
+        raise CLIError(f"--alpha must be in [0, 1], got {args.alpha}")
+    if not Path(args.image).is_file():
+        raise CLIError(f"image {args.image!r} does not exist")
+    import io  # only now: argument errors above are reported without the torch import
+
+    from .attention import attention_picture
+    from .checkpoints import atomic_write_bytes
+    from .loader import load_stp
+    from .transforms import load_image
+
+    image = load_image(args.image)
+    enc = load_stp(args.model, device=args.device, dtype=args.dtype, **_load_kwargs(args))
+    picture = attention_picture(enc, image, alpha=args.alpha)
+    buf = io.BytesIO()
+    picture.save(buf, format=fmt)
+    atomic_write_bytes(out, buf.getvalue())
+    print(f"wrote the last-block [CLS] attention of {args.model} on {args.image} to {out}", file=sys.stderr)
+    return 0
+
+
+def cmd_export_onnx(args: argparse.Namespace) -> int:
+    out = Path(args.out)
+    if out.suffix.lower() != ".onnx":
+        raise CLIError(f"--out must end in .onnx, got {out.name!r}")
+    if out.exists() and not args.force:
+        raise CLIError(f"{out} already exists; pass --force to overwrite it")
+    from .export import export_onnx  # torch and the exporter only now
+
+    res = export_onnx(args.name, out, dynamic_batch=args.dynamic_batch, opset=args.opset,
+                      batch_size=args.batch_size, overwrite=args.force, check=not args.no_check,
+                      **_load_kwargs(args))
+    checked = ("not checked (install onnxruntime to compare with torch)" if res.max_abs_diff is None
+               else f"max |onnxruntime - torch| = {res.max_abs_diff:.2g}")
+    print(f"wrote {out}: input {INPUT_DOC} {tuple(res.input_shape)} -> [CLS] (N, {res.embed_dim}); {checked}",
+          file=sys.stderr)
+    return 0
+
+
+INPUT_DOC = "'pixel_values' normalised float32"
 
 
 # ---------------------------------------------------------------------------- parser
@@ -204,6 +258,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="write into a non-empty directory")
     _add_source_opts(p)
     p.set_defaults(func=cmd_convert)
+
+    p = sub.add_parser("attention", help="draw the last block's [CLS] attention over an image (the paper's figure)")
+    p.add_argument("image", help="an image file")
+    p.add_argument("--model", default="vit-b16", help="model name, checkpoint path or hf-hub:owner/repo")
+    p.add_argument("--out", required=True, help="output picture: .png or .jpg")
+    p.add_argument("--alpha", type=float, default=0.6, help="strength of the overlay in [0, 1] (default 0.6)")
+    p.add_argument("--dtype", default=None, choices=["fp32", "bf16", "fp16"])
+    p.add_argument("--device", default=None)
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    _add_source_opts(p)
+    p.set_defaults(func=cmd_attention)
+
+    p = sub.add_parser("export-onnx", help="export the [CLS] feature to ONNX (checked in onnxruntime if installed)")
+    p.add_argument("name", help="model name, checkpoint path or hf-hub:owner/repo")
+    p.add_argument("--out", required=True, help="output file, .onnx (written atomically)")
+    p.add_argument("--dynamic-batch", action="store_true", help="symbolic batch dimension (default: fixed)")
+    p.add_argument("--batch-size", type=int, default=1, help="the fixed batch size (default 1)")
+    p.add_argument("--opset", type=int, default=18, help="ONNX opset (default 18)")
+    p.add_argument("--no-check", action="store_true", help="skip the onnxruntime comparison with torch")
+    p.add_argument("--force", action="store_true", help="overwrite an existing output file")
+    _add_source_opts(p)
+    p.set_defaults(func=cmd_export_onnx)
 
     return parser
 

@@ -8,10 +8,17 @@ The module is frozen by default and stays in eval mode when a parent policy call
 
 from __future__ import annotations
 
+import os
+import sys
+import warnings
+from contextlib import contextmanager
 from functools import partial
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Tuple, Union
+from pathlib import Path
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Tuple, Union
 
 import torch
+import torch.nn.functional as F
+from huggingface_hub import ModelHubMixin
 from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
@@ -39,20 +46,88 @@ def resolve_dtype(dtype: DTypeLike) -> Optional[torch.dtype]:
         raise ValueError(f"unknown dtype {dtype!r}: use 'fp32', 'bf16' or 'fp16' (or a torch dtype)") from None
 
 
-class STPEncoder(VisionTransformer):
+def _tracing() -> bool:
+    """True under torch.compile / torch.export / ONNX export / jit tracing: no eager-only tricks there."""
+    compiler = getattr(torch, "compiler", None)
+    if compiler is not None and (compiler.is_compiling() or getattr(compiler, "is_exporting", lambda: False)()):
+        return True
+    onnx = sys.modules.get("torch.onnx")  # not imported: certainly not exporting (and no import cost)
+    return torch.jit.is_tracing() or (onnx is not None and onnx.is_in_onnx_export())
+
+
+def _same_device(a: torch.device, b: torch.device) -> bool:
+    """``cuda`` and ``cuda:0`` name the same device when 0 is the current one."""
+    if a.type != b.type:
+        return False
+    if a.index is None or b.index is None:
+        cur = torch.cuda.current_device() if a.type == "cuda" and torch.cuda.is_available() else 0
+        return (a.index if a.index is not None else cur) == (b.index if b.index is not None else cur)
+    return a.index == b.index
+
+
+@contextmanager
+def thread_limit(num_threads: Optional[int]) -> Iterator[None]:
+    """Run a block with ``torch.set_num_threads(num_threads)``, restoring the caller's setting after.
+
+    ``None`` leaves the process setting alone: stp_hub never changes the user's thread count
+    behind their back (a control loop may pin the encoder to fewer cores than the machine has).
+    Inter-op threads can only be set once per process, so they are left to the application.
+    """
+    if num_threads is None:
+        yield
+        return
+    if int(num_threads) < 1:
+        raise ValueError(f"num_threads must be >= 1 (or None to keep torch's setting), got {num_threads}")
+    before = torch.get_num_threads()
+    torch.set_num_threads(int(num_threads))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
+#: The mixin's card, used only where stp_hub writes none (an architecture it has no card for).
+_FALLBACK_CARD = """---
+{{ card_data }}
+---
+
+# STP encoder (saved with stp_hub)
+
+A ViT encoder with STP's fixed 2-D sin-cos position table. Its architecture and data config are
+recorded in `config.json`. stp_hub has no card for this architecture and does not record how the
+weights were trained: whoever trained them should describe it here.
+
+```python
+from stp_hub import load_stp
+
+enc = load_stp("path/to/this/folder")  # or "hf-hub:<owner>/<repo>" once uploaded
+```
+"""
+
+
+class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", license="apache-2.0",
+                 pipeline_tag="image-feature-extraction", tags=["robotics", "vit", "stp"],
+                 model_card_template=_FALLBACK_CARD):
     """A plain ViT whose ``forward`` returns the [CLS] token after the final LayerNorm.
 
     State-dict keys are the published ones (``cls_token``, ``pos_embed``, ``patch_embed.proj``,
     ``blocks.N.*``, ``norm``), so published encoder weights load key for key.
+
+    It is a ``huggingface_hub.ModelHubMixin``: ``save_pretrained`` / ``push_to_hub`` write
+    stp_hub's format (through :func:`stp_hub.loader.save_pretrained`) and ``from_pretrained``
+    goes through :func:`stp_hub.load_stp`, which loads strictly.
     """
 
     def __init__(self, arch: ArchConfig = ArchConfig(), data_config: Optional[DataConfig] = None,
-                 name: Optional[str] = None) -> None:
+                 name: Optional[str] = None, *, random_init: bool = True) -> None:
+        # random_init=False skips timm's weight initialisation: the loader builds on the meta
+        # device and assigns the loaded tensors, so initialising them first is wasted time.
         super().__init__(
             img_size=arch.img_size, patch_size=arch.patch_size, embed_dim=arch.embed_dim,
             depth=arch.depth, num_heads=arch.num_heads, mlp_ratio=arch.mlp_ratio,
             qkv_bias=arch.qkv_bias, num_classes=0, global_pool="token", class_token=True,
             norm_layer=partial(nn.LayerNorm, eps=arch.norm_eps), dynamic_img_size=True,
+            weight_init="" if random_init else "skip",
         )
         self.arch = arch
         self.data_config = data_config or DataConfig(input_size=(arch.img_size, arch.img_size))
@@ -63,7 +138,12 @@ class STPEncoder(VisionTransformer):
         # is saved (the published files hold it) but never trained or decayed.
         del self.pos_embed
         self.register_buffer("pos_embed", sincos_pos_table(*arch.grid_size, arch.embed_dim))
-        self._pos_cache: Dict[Tuple[int, int, torch.dtype, torch.device], torch.Tensor] = {}
+        self._pos_cache: Dict[Tuple[Any, ...], torch.Tensor] = {}
+        #: Normalisation folded into the patch-embed conv for uint8 input (see ``_folded_patch_embed``).
+        self._fold_cache: Optional[Tuple[Tuple[Any, ...], torch.Tensor, torch.Tensor]] = None
+        #: ``compile_for_inference`` settings and the compiled callables (None: eager).
+        self._compile_opts: Optional[Dict[str, Any]] = None
+        self._compiled: Optional[Dict[str, Callable[[torch.Tensor], torch.Tensor]]] = None
         self._frozen = False
         self.freeze()
 
@@ -100,6 +180,7 @@ class STPEncoder(VisionTransformer):
         for p in self.parameters():
             p.requires_grad_(True)
         self._frozen = False
+        self._drop_compiled("unfreeze()")  # compiled code has the frozen weights baked in
         return self
 
     def train(self, mode: bool = True) -> "STPEncoder":
@@ -108,7 +189,15 @@ class STPEncoder(VisionTransformer):
     # ------------------------------------------------------------------ position table
     def _pos_table(self, gh: int, gw: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
         if (gh, gw) == self.arch.grid_size:
-            return self.pos_embed.to(dtype)
+            table = self.pos_embed
+            if table.dtype == dtype or _tracing():
+                return table.to(dtype)
+            # A bf16/fp16 model would cast the float32 buffer on every call: cast it once.
+            key = ("buffer", dtype, table.device, table.data_ptr(), table._version)
+            cached = self._pos_cache.get(key)
+            if cached is None:
+                cached = self._pos_cache[key] = table.to(dtype)
+            return cached
         key = (gh, gw, dtype, device)
         table = self._pos_cache.get(key)
         if table is None:
@@ -122,12 +211,30 @@ class STPEncoder(VisionTransformer):
         # timm's dynamic_img_size path hands us NHWC patches; add the exact table for this grid.
         b, gh, gw, c = x.shape
         x = x.reshape(b, gh * gw, c)
-        x = torch.cat([self.cls_token.expand(b, -1, -1).to(x.dtype), x], dim=1)
-        return self.pos_drop(x + self._pos_table(gh, gw, x.dtype, x.device))
+        table = self._pos_table(gh, gw, x.dtype, x.device)
+        if _tracing() or (torch.is_grad_enabled() and (x.requires_grad or self.cls_token.requires_grad)):
+            x = torch.cat([self.cls_token.expand(b, -1, -1).to(x.dtype), x], dim=1)
+            return self.pos_drop(x + table)
+        # Inference: write [CLS] and patches + table straight into the output (one pass over the
+        # tokens instead of cat + add); the same additions, so the same values.
+        out = x.new_empty((b, 1 + gh * gw, c))
+        out[:, :1] = self.cls_token.to(x.dtype) + table[:, :1]
+        torch.add(x, table[:, 1:], out=out[:, 1:])
+        return self.pos_drop(out)
 
     def _apply(self, fn, *args, **kwargs):  # .to()/.cuda()/.half() invalidate cached tables
         self._pos_cache = {}
-        return super()._apply(fn, *args, **kwargs)
+        self._fold_cache = None
+        self._drop_compiled(None)  # recompiled lazily for the new dtype/device
+        table = self._buffers.get("pos_embed")
+        out = super()._apply(fn, *args, **kwargs)
+        # The fixed table stays exact float32 whatever the weights' dtype (it is cast per forward),
+        # so a bf16/fp16 model's state_dict() and save_pretrained() still hold the exact formula.
+        new = self._buffers.get("pos_embed")
+        if (table is not None and new is not None and table.dtype == torch.float32
+                and new.dtype != torch.float32 and new.is_floating_point()):
+            self._buffers["pos_embed"] = table.to(new.device)
+        return out
 
     # ------------------------------------------------------------------ input checks
     def check_input(self, x: Any) -> torch.Tensor:
@@ -158,17 +265,21 @@ class STPEncoder(VisionTransformer):
     # ------------------------------------------------------------------ forward variants
     def forward_tokens(self, x: torch.Tensor) -> torch.Tensor:
         """All tokens ``(N, 1 + L, D)`` after the final LayerNorm; token 0 is [CLS]."""
-        return self.forward_features(self.check_input(x))
+        return self._run_features("tokens", self.check_input(x))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        """The [CLS] feature ``(N, D)`` after the final LayerNorm, as the paper's policies use it."""
-        return self.forward_tokens(x)[:, 0]
+        """The [CLS] feature ``(N, D)`` after the final LayerNorm, as the paper's policies use it.
+
+        With a classifier head (``reset_classifier(n)``, or timm's ``num_classes=n``) it returns
+        the head's logits instead; with ``num_classes=0`` the head is the identity.
+        """
+        return self.forward_head(self.forward_tokens(x))
 
     def forward_feature_map(self, x: torch.Tensor) -> torch.Tensor:
         """Patch tokens as a map ``(N, D, H/16, W/16)`` for token- and map-based policies."""
         x = self.check_input(x)
         gh, gw = x.shape[-2] // self.patch_size, x.shape[-1] // self.patch_size
-        tokens = self.forward_features(x)[:, self.num_prefix_tokens:]
+        tokens = self._run_features("tokens", x)[:, self.num_prefix_tokens:]
         return tokens.transpose(1, 2).reshape(x.shape[0], self.embed_dim, gh, gw)
 
     def forward_intermediates(self, x: torch.Tensor, *args: Any, **kwargs: Any):  # type: ignore[override]
@@ -177,29 +288,221 @@ class STPEncoder(VisionTransformer):
 
     @torch.inference_mode()
     def extract(self, images: Any, batch_size: int = 32, *, device: Union[str, torch.device, None] = None,
-                out_dtype: torch.dtype = torch.float32, progress: bool = False) -> torch.Tensor:
+                out_dtype: torch.dtype = torch.float32, progress: bool = False,
+                num_threads: Optional[int] = None) -> torch.Tensor:
         """[CLS] features ``(N, D)`` (float32, CPU) from raw images of any supported kind.
 
         ``images``: a PIL image or list of them, a uint8 numpy array HWC/NHWC, or a torch
         uint8/float tensor NCHW/NHWC (float means [0, 1]). Images are resized batched on
-        tensors according to ``self.data_config``.
+        tensors according to ``self.data_config``. uint8 pixels skip the normalisation pass:
+        it is folded into the patch-embed conv. ``num_threads`` sets torch's intra-op threads
+        for this call only (``None``: the process setting).
+
+        On CUDA, batches go through pinned memory with non-blocking copies and features stay on
+        the GPU until the end, so the CPU prepares batch i+1 while the GPU runs batch i.
         """
         from .transforms import Preprocessor  # transforms sit above the encoder
 
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if device is not None and torch.device(device) != self.device:
+        if device is not None and not _same_device(torch.device(device), self.device):
             raise ValueError(f"the encoder lives on {self.device}; move it with enc.to({str(device)!r}) "
                              "before extract(device=...)")
         pre = Preprocessor(self.data_config)
-        batches: Iterable[torch.Tensor] = pre.batches(images, batch_size, device=self.device, dtype=self.dtype)
-        if progress:
-            from tqdm.auto import tqdm
+        with thread_limit(num_threads):
+            parsed = pre.as_images(images)
+            batches: Iterable[torch.Tensor] = pre.resize_batches(parsed, batch_size)
+            if progress:
+                from tqdm.auto import tqdm
 
-            total = -(-pre.num_images(images) // batch_size)
-            batches = tqdm(batches, total=total, desc="extract", unit="batch")
-        outs = [self.forward_features(x)[:, 0].to("cpu", out_dtype) for x in batches]
-        return torch.cat(outs, 0)
+                n = parsed.shape[0] if isinstance(parsed, torch.Tensor) else len(parsed)
+                batches = tqdm(batches, total=-(-n // batch_size), desc="extract", unit="batch")
+            cuda = self.device.type == "cuda"
+            fold = self._can_fold()
+            outs = []
+            for x in batches:  # uint8 or [0, 1] float at the input size, not normalised
+                if cuda and x.device.type == "cpu":
+                    x = x.pin_memory()
+                if x.dtype == torch.uint8 and fold:
+                    x = x.to(self.device, non_blocking=True)
+                    feats = self._run_features("uint8", x, self._folded_patch_embed())
+                else:
+                    feats = self._run_features("tokens", pre.normalise(x, self.device, self.dtype))
+                # copy the [CLS] row out so the batch's token tensor is freed; stays on the device
+                outs.append(feats[:, 0].to(dtype=out_dtype, copy=True))
+            return torch.cat(outs, 0).to("cpu")
+
+    # ------------------------------------------------------------------ fast inference paths
+    def _can_fold(self) -> bool:
+        """Whether the uint8 fast path applies: a plain conv patch embed returning NHWC patches."""
+        pe = self.patch_embed
+        proj = getattr(pe, "proj", None)
+        return (isinstance(proj, nn.Conv2d) and proj.in_channels == len(self.data_config.mean) == 3
+                and not getattr(pe, "flatten", True) and not getattr(pe, "dynamic_img_pad", False)
+                and str(getattr(pe, "output_fmt", "")).endswith("NHWC"))
+
+    def _fold_patch_embed(self) -> Tuple[torch.Tensor, torch.Tensor]:
+        """The patch-embed conv with ``(x / 255 - mean) / std`` folded in, in the weights' dtype.
+
+        ``conv(W, b)((x/255 - m)/s) = conv(W / (255 s), b - sum W m / s)(x)`` exactly; the folded
+        weights are computed in float64 and rounded once to the weights' dtype.
+        """
+        proj = self.patch_embed.proj
+        w = proj.weight.detach().to("cpu", torch.float64)
+        mean = torch.tensor(self.data_config.mean, dtype=torch.float64).view(1, -1, 1, 1)
+        std = torch.tensor(self.data_config.std, dtype=torch.float64).view(1, -1, 1, 1)
+        bias = (proj.bias.detach().to("cpu", torch.float64) if proj.bias is not None
+                else torch.zeros(w.shape[0], dtype=torch.float64))
+        wf = w / (255.0 * std)
+        bf = bias - (w * (mean / std)).sum(dim=(1, 2, 3))
+        return (wf.to(proj.weight.device, proj.weight.dtype), bf.to(proj.weight.device, proj.weight.dtype))
+
+    def _folded_patch_embed(self) -> Tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`_fold_patch_embed`, cached until the weights, their dtype/device or the data config change."""
+        proj = self.patch_embed.proj
+        b = proj.bias
+        key = (proj.weight.data_ptr(), proj.weight._version, proj.weight.dtype, proj.weight.device,
+               None if b is None else (b.data_ptr(), b._version), self.data_config.mean, self.data_config.std)
+        if self._fold_cache is None or self._fold_cache[0] != key:
+            with torch.inference_mode(False), torch.no_grad():
+                wf, bf = self._fold_patch_embed()
+            self._fold_cache = (key, wf, bf)
+        return self._fold_cache[1], self._fold_cache[2]
+
+    def _forward_features_uint8(self, x: torch.Tensor, folded: Tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
+        """``forward_features`` of raw 0-255 pixels ``(N, 3, H, W)`` with the normalisation folded in.
+
+        The same modules as timm's ``forward_features``; only the patch-embed conv uses the
+        folded weights, and uint8 -> bf16/fp16/fp32 is exact, so no normalised image is made.
+        """
+        w, b = folded
+        proj = self.patch_embed.proj
+        x = F.conv2d(x.to(w.dtype), w, b, stride=proj.stride, padding=proj.padding)
+        x = self.patch_embed.norm(x.permute(0, 2, 3, 1))  # NHWC, as the dynamic-size patch embed returns
+        x = self._pos_embed(x)
+        x = self.patch_drop(x)
+        x = self.norm_pre(x)
+        x = self.blocks(x)
+        return self.norm(x)
+
+    def compile_for_inference(self, *, backend: str = "inductor", freezing: bool = True,
+                              dynamic: Optional[bool] = None) -> "STPEncoder":
+        """Run ``forward``/``extract`` through ``torch.compile`` (opt-in; eager is the default).
+
+        With inductor and ``freezing`` (the default) the frozen weights become constants of the
+        compiled code: linear weights are pre-packed for oneDNN/MKL and GELU/bias/residual adds
+        are fused into the matmuls, which is where a CPU spends its non-matmul time. The first
+        call for each new input shape compiles (tens of seconds on a small CPU). Changing the
+        weights (``load_state_dict``, ``unfreeze``, ``.to()``) drops the compiled code; it is
+        rebuilt lazily. If compilation fails (no C++ compiler, unsupported platform) stp_hub
+        warns once and runs eager. Returns ``self``.
+        """
+        self._compile_opts = {"backend": backend, "freezing": bool(freezing), "dynamic": dynamic}
+        self._compiled = None
+        self._compile_now()
+        return self
+
+    @property
+    def is_compiled(self) -> bool:
+        """Whether calls go through ``torch.compile`` (False after a failed compilation)."""
+        return self._compile_opts is not None
+
+    def _compile_now(self) -> None:
+        opts = self._compile_opts
+        if opts is None:
+            return
+        options = {"freezing": True} if opts["freezing"] and opts["backend"] == "inductor" else None
+        try:
+            kw = {"backend": opts["backend"], "dynamic": opts["dynamic"], "options": options}
+            self._compiled = {"owner": id(self),  # a deepcopy must not call into the original module
+                              "tokens": torch.compile(self.forward_features, **kw),
+                              "uint8": torch.compile(self._forward_features_uint8, **kw)}
+        except Exception as e:  # noqa: BLE001 - any failure means: run eager
+            self._compile_failed(e)
+
+    def _compile_failed(self, error: BaseException) -> None:
+        first = " ".join(str(error).split())[:300] or type(error).__name__
+        warnings.warn(f"torch.compile failed ({type(error).__name__}: {first}); stp_hub runs this encoder eager "
+                      "(same results, slower). Call enc.compile_for_inference() again to retry.",
+                      RuntimeWarning, stacklevel=3)
+        self._compile_opts = None
+        self._compiled = None
+
+    def _drop_compiled(self, reason: Optional[str] = None) -> None:
+        self._compiled = None  # the settings stay: recompiled on the next call
+
+    def _run_features(self, kind: str, x: torch.Tensor, *extra: Any) -> torch.Tensor:
+        """Eager ``forward_features`` / uint8 path, or its compiled version after ``compile_for_inference``."""
+        eager = self.forward_features if kind == "tokens" else self._forward_features_uint8
+        if self._compile_opts is None or not self._frozen or _tracing():
+            return eager(x, *extra)
+        if self._compiled is None or self._compiled.get("owner") != id(self):
+            self._compile_now()
+            if self._compiled is None:
+                return eager(x, *extra)
+        try:
+            return self._compiled[kind](x, *extra)
+        except Exception as e:  # noqa: BLE001
+            out = eager(x, *extra)  # a genuinely bad input raises here, exactly as without compile
+            self._compile_failed(e)
+            return out
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):  # type: ignore[override]
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self._pos_cache = {}
+        self._fold_cache = None
+        self._drop_compiled("load_state_dict()")  # frozen constants would be stale
+        return out
+
+    def __getstate__(self) -> Dict[str, Any]:
+        state = dict(self.__dict__)
+        state["_compiled"] = None  # compiled callables are bound to this instance and not picklable
+        return state
+
+    # ------------------------------------------------------------------ huggingface_hub mixin
+    def _save_pretrained(self, save_directory: Path) -> None:
+        """stp_hub's format (config.json + model.safetensors + README.md card), atomically per file."""
+        from .loader import save_pretrained  # the loader sits above the encoder
+
+        save_pretrained(self, save_directory)
+
+    @classmethod
+    def from_pretrained(cls, pretrained_model_name_or_path: Union[str, "os.PathLike[str]"] = "vit-b16", *,
+                        force_download: bool = False, token: Union[str, bool, None] = None,
+                        cache_dir: Union[str, "os.PathLike[str]", None] = None, local_files_only: bool = False,
+                        revision: Optional[str] = None, **load_kwargs: Any) -> "STPEncoder":
+        """Any source :func:`stp_hub.load_stp` accepts, plus plain hub repo ids in stp_hub's format.
+
+        The mixin's generic version first downloads ``config.json`` and maps its keys onto
+        ``__init__`` arguments; stp_hub's config describes the architecture itself, so this goes
+        straight to :meth:`_from_pretrained`. Loading is strict: a missing or extra tensor is an error.
+        """
+        return cls._from_pretrained(model_id=str(pretrained_model_name_or_path), revision=revision,
+                                    cache_dir=cache_dir, force_download=force_download,
+                                    local_files_only=local_files_only, token=token, **load_kwargs)
+
+    @classmethod
+    def _from_pretrained(cls, *, model_id: str, revision: Optional[str], cache_dir: Any, force_download: bool,
+                         local_files_only: bool, token: Union[str, bool, None], **load_kwargs: Any) -> "STPEncoder":
+        from .loader import HF_HUB_PREFIX, load_stp
+        from .registry import is_registered, list_models, get_variant
+
+        if force_download:
+            raise ValueError("force_download is not supported: stp_hub verifies downloads against the hub's "
+                             "hash and evicts bad copies itself; to refetch anyway, delete the file from the "
+                             "Hugging Face cache")
+        source = model_id
+        if not (is_registered(model_id) or model_id.startswith(HF_HUB_PREFIX) or os.path.exists(model_id)
+                or os.path.exists(os.path.expanduser(model_id))):
+            published = [n for n in list_models(pretrained=True) if get_variant(n).source.repo_id == model_id]
+            if published:  # the authors' repo holds .pth files: load it as the registered variant
+                source = published[0]
+                load_kwargs.setdefault("repo_id", model_id)
+            elif "/" in model_id and not model_id.startswith(("/", ".", "~", "\\")) and not model_id.endswith(
+                    (".pth", ".pt", ".bin", ".ckpt", ".safetensors")):  # "owner/repo", not a missing path
+                source = HF_HUB_PREFIX + model_id
+        return load_stp(source, revision=revision, cache_dir=cache_dir, token=token,
+                        local_files_only=True if local_files_only else None, **load_kwargs)
 
     def extra_repr(self) -> str:
         a = self.arch
@@ -220,7 +523,7 @@ def build_encoder(arch: ArchConfig, state_dict: Optional[Mapping[str, torch.Tens
         enc = STPEncoder(arch, data_config, name)
     else:
         with torch.device("meta"):
-            enc = STPEncoder(arch, data_config, name)
+            enc = STPEncoder(arch, data_config, name, random_init=False)
         enc.load_state_dict(dict(state_dict), strict=True, assign=True)
         if enc.cls_token.dtype != torch.float32 and torch_dtype is None:
             torch_dtype = torch.float32

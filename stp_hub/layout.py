@@ -178,11 +178,12 @@ def describe_problems(missing: Sequence[str], unexpected: Sequence[str],
 
 
 def infer_arch(sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None,
-               norm_eps: float = 1e-6) -> ArchConfig:
+               norm_eps: float = 1e-6, *, guess_heads: bool = True) -> ArchConfig:
     """Recover an :class:`ArchConfig` from tensor shapes.
 
     Widths, depth, patch size, MLP ratio and grid follow from shapes; the head count does not,
-    so it comes from metadata, a registered variant of the same shape, or 64-wide heads.
+    so it comes from metadata, a registered variant of the same shape, or (``guess_heads``)
+    64-wide heads; with ``guess_heads=False`` an unknown head count raises ``ValueError``.
     """
     try:
         w = sd["patch_embed.proj.weight"]
@@ -198,6 +199,10 @@ def infer_arch(sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None,
 
         same = [v.arch.num_heads for v in _VARIANTS.values()
                 if (v.arch.embed_dim, v.arch.depth, v.arch.patch_size) == (d, depth, p)]
+        if not same and not guess_heads:
+            raise ValueError(f"the head count of a {d}-wide, {depth}-deep ViT is not recorded in the file and no "
+                             f"registered variant has this shape: pass arch=ArchConfig(embed_dim={d}, depth={depth}, "
+                             f"patch_size={p}, num_heads=N)")
         num_heads = same[0] if same else max(1, d // 64)
     return ArchConfig(patch_size=int(p), embed_dim=int(d), depth=int(depth), num_heads=int(num_heads),
                       mlp_ratio=hidden / d, qkv_bias="blocks.0.attn.qkv.bias" in sd,

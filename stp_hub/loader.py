@@ -18,7 +18,8 @@ from .checkpoints import (Checkpoint, encoder_state_dict, read_checkpoint, safet
                           save_safetensors_atomic, stp_hub_config, write_stp_hub_dir)
 from .encoder import DTypeLike, STPEncoder, build_encoder
 from .errors import CheckpointError, UnknownModelError
-from .registry import ArchConfig, DataConfig, ModelVariant, get_variant, is_registered, resolve_source, variant_for_arch
+from .registry import (ArchConfig, DataConfig, ModelVariant, get_variant, is_registered, resolve_source,
+                       suggest_names, variant_for_arch)
 
 logger = logging.getLogger(__name__)
 
@@ -80,7 +81,9 @@ def load_stp(name_or_path: PathLike = "vit-b16", *, pretrained: bool = True,
         return _finish(sd, info.pop("_arch"), None, None, device, dtype, info)
 
     if any(h in spec for h in _PATH_HINTS):
-        raise CheckpointError(f"no checkpoint at {spec}: the path does not exist")
+        close = suggest_names(spec)
+        hint = f" (did you mean the model name {close[0]!r}?)" if close else ""
+        raise CheckpointError(f"no checkpoint at {spec}: the path does not exist{hint}")
     get_variant(spec)  # raises UnknownModelError with a did-you-mean hint
     raise UnknownModelError(spec)  # pragma: no cover
 
@@ -175,6 +178,10 @@ def save_pretrained(enc: STPEncoder, save_directory: PathLike, *, card: Union[bo
     """
     if not isinstance(enc, STPEncoder):
         raise TypeError(f"save_pretrained expects an STPEncoder, got {type(enc).__name__}")
+    if enc.num_classes:  # stp_hub's format is the published encoder layout: no classifier
+        raise ValueError(f"this encoder has a {enc.num_classes}-class head, which stp_hub's format cannot hold; "
+                         "save the head separately (e.g. torch.save(enc.head.state_dict(), 'head.pt')) and call "
+                         "enc.reset_classifier(0) before save_pretrained")
     variant = variant_for_arch(enc.arch)
     timm_name = variant.timm_name if variant else None
     sd = {k: v.detach().to("cpu", torch.float32) for k, v in enc.state_dict().items()}
@@ -188,11 +195,18 @@ def save_pretrained(enc: STPEncoder, save_directory: PathLike, *, card: Union[bo
 
 
 def _default_card(enc: STPEncoder) -> Optional[str]:
-    try:
-        from .cards import render_model_card
-    except ImportError:
+    """A generic card naming the weights' source; never the published card.
+
+    A saved model may have been fine-tuned or post-pre-trained since it was loaded, and
+    stp_hub cannot tell, so copying the paper's results onto it would misattribute them.
+    """
+    from .cards import render_model_card
+
+    variant = variant_for_arch(enc.arch)
+    name = enc.model_name if enc.model_name and is_registered(enc.model_name) else (variant.name if variant else None)
+    if name is None:  # an unregistered architecture: no card rather than a wrong one
         return None
-    return render_model_card(enc.model_name or "vit-b16", base_model=enc.source_info.get("source"))
+    return render_model_card(name, base_model=str(enc.source_info.get("source") or "unknown source"))
 
 
 def convert(src: PathLike, dst_dir: PathLike, *, arch: Optional[ArchConfig] = None,
@@ -210,7 +224,7 @@ def variant_summary(variant: ModelVariant) -> Dict[str, Any]:
     """What ``stp-hub info`` prints: sources, data config and parameter count."""
     from .layout import count_parameters, encoder_layout, full_layout
 
-    src = variant.source
+    src = resolve_source(variant) if variant.source is not None else None  # with STP_HUB_* overrides
     return {
         "name": variant.name,
         "description": variant.description,

@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import difflib
 import os
+import re
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Tuple
 
@@ -183,12 +184,34 @@ def get_variant(name: str) -> ModelVariant:
     try:
         return _VARIANTS[name]
     except KeyError:
-        close = difflib.get_close_matches(name, list(_VARIANTS), n=3)
+        close = suggest_names(name)
         hint = f" Did you mean {', '.join(repr(c) for c in close)}?" if close else ""
         raise UnknownModelError(
             f"unknown model {name!r}.{hint} Known models: {', '.join(list_models())}. "
             "You can also pass a path to a checkpoint file or directory, or 'hf-hub:owner/repo'."
         ) from None
+
+
+def _name_key(name: str) -> str:
+    return re.sub(r"[^a-z0-9]", "", str(name).lower())
+
+
+def suggest_names(name: str, n: int = 3) -> List[str]:
+    """Registered names close to ``name``, ignoring case and punctuation ("ViT-B/16" -> "vit-b16");
+    timm names ("stp_vit_base_patch16") point to their variant."""
+    keys: Dict[str, str] = {}
+    for v in _VARIANTS.values():
+        keys.setdefault(_name_key(v.name), v.name)
+        if v.timm_name:
+            keys.setdefault(_name_key(v.timm_name), v.name)
+    key = _name_key(name)
+    if key in keys:
+        return [keys[key]]
+    out: List[str] = []
+    for k in difflib.get_close_matches(key, list(keys), n=n):
+        if keys[k] not in out:
+            out.append(keys[k])
+    return out
 
 
 def is_registered(name: str) -> bool:

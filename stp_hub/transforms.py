@@ -8,6 +8,7 @@ same pixels give the same features.
 
 from __future__ import annotations
 
+import math
 import os
 from typing import Any, Iterator, List, Optional, Sequence, Tuple, Union
 
@@ -37,7 +38,8 @@ def _pil_to_chw(img: Any) -> torch.Tensor:
 def _array_to_tensor(x: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
     if isinstance(x, np.ndarray):
         if x.dtype in (np.uint8, np.float16, np.float32, np.float64):
-            return torch.from_numpy(np.ascontiguousarray(x))
+            # np.asarray(pil_image) is read-only; torch warns on wrapping it, so copy those
+            return torch.from_numpy(np.ascontiguousarray(x) if x.flags.writeable else x.copy())
         raise ValueError(f"unsupported image dtype {x.dtype}: use uint8 (0-255) or float in [0, 1]")
     if x.dtype == torch.uint8 or x.is_floating_point():
         return x
@@ -126,8 +128,10 @@ class Preprocessor:
                 raise ValueError(f"empty batch or zero-sized image: shape {tuple(images.shape)}")
             _check_values(x)
             return x
+        hint = (" (open image files first, e.g. stp_hub.transforms.load_image(path))"
+                if isinstance(images, (str, os.PathLike)) else "")
         raise TypeError(f"unsupported image input {type(images).__name__}: pass a PIL image, a list of them, "
-                        "a numpy array or a torch tensor")
+                        f"a numpy array or a torch tensor{hint}")
 
     def _one(self, img: Any, i: int) -> torch.Tensor:
         if _is_pil(img):
@@ -139,7 +143,9 @@ class Preprocessor:
             x = _fix_channels(_to_nchw(_array_to_tensor(img), channels_last_first=isinstance(img, np.ndarray)))
             _check_values(x)
             return x
-        raise TypeError(f"item {i} of the list is a {type(img).__name__}, not an image")
+        hint = (": open image files first, e.g. stp_hub.transforms.load_image(path)"
+                if isinstance(img, (str, os.PathLike)) else "")
+        raise TypeError(f"item {i} of the list is a {type(img).__name__}, not an image{hint}")
 
     # -------------------------------------------------------------- resizing
     def resize(self, x: torch.Tensor) -> torch.Tensor:
@@ -147,11 +153,13 @@ class Preprocessor:
         th, tw = self.cfg.input_size
         h, w = x.shape[-2:]
         if self.cfg.resize_mode == "center_crop":
-            short = round(min(th, tw) / self.cfg.crop_pct)
-            scale = short / min(h, w)
-            rh, rw = max(th, round(h * scale)), max(tw, round(w * scale))
+            # timm's eval transform, with torchvision's arithmetic: shorter side to
+            # floor(size / crop_pct), longer side truncated, crop offsets rounded.
+            short = math.floor(min(th, tw) / self.cfg.crop_pct)
+            rh, rw = (short, int(short * w / h)) if h <= w else (int(short * h / w), short)
+            rh, rw = max(th, rh), max(tw, rw)
             x = self._interp(x, (rh, rw))
-            top, left = (rh - th) // 2, (rw - tw) // 2
+            top, left = int(round((rh - th) / 2.0)), int(round((rw - tw) / 2.0))
             return x[..., top:top + th, left:left + tw]
         return self._interp(x, (th, tw))
 
@@ -164,7 +172,8 @@ class Preprocessor:
             # uint8 antialiased resampling has a fast (and saturating) CPU kernel in channels-last
             y = F.interpolate(x.contiguous(memory_format=torch.channels_last), size=size, mode=mode, **kw)
             return y.contiguous()
-        src = x if x.is_floating_point() else x.float()
+        # float16/bfloat16 have no CPU antialiased kernel: resample in float32
+        src = x if x.dtype in (torch.float32, torch.float64) else x.float()
         y = F.interpolate(src, size=size, mode=mode, **kw)
         if x.dtype == torch.uint8:
             return y.round_().clamp_(0, 255).to(torch.uint8)
@@ -185,14 +194,22 @@ class Preprocessor:
     def batches(self, images: ImageInput, batch_size: int, device: Union[str, torch.device, None] = None,
                 dtype: torch.dtype = torch.float32) -> Iterator[torch.Tensor]:
         """Yield normalised ``(B, 3, H, W)`` batches; resizing happens per batch."""
-        parsed = self.as_images(images)
+        for x in self.resize_batches(self.as_images(images), batch_size):
+            yield self.normalise(x, device, dtype)
+
+    def resize_batches(self, parsed: Union[torch.Tensor, List[torch.Tensor]],
+                       batch_size: int) -> Iterator[torch.Tensor]:
+        """Yield ``(B, 3, H, W)`` batches of :meth:`as_images` output at the input size, not normalised.
+
+        Values stay uint8 (or [0, 1] float), so a caller can fold the normalisation into its
+        first layer (``STPEncoder.extract`` does) instead of writing a float copy of the batch.
+        """
         if isinstance(parsed, torch.Tensor):
             for i in range(0, parsed.shape[0], batch_size):
-                yield self.normalise(self.resize(parsed[i:i + batch_size]), device, dtype)
+                yield self.resize(parsed[i:i + batch_size])
         else:
             for i in range(0, len(parsed), batch_size):
-                chunk = torch.cat([self.resize(p) for p in parsed[i:i + batch_size]], 0)
-                yield self.normalise(chunk, device, dtype)
+                yield torch.cat([self.resize(p) for p in parsed[i:i + batch_size]], 0)
 
     def num_images(self, images: ImageInput) -> int:
         parsed = self.as_images(images)
