@@ -1,0 +1,49 @@
+"""Policy-side adapters: observation fusion, feature caches, behaviour cloning, gym wrappers.
+
+Names are imported on first use, so ``import stp_hub.adapters`` stays cheap and optional
+dependencies (gymnasium, ...) are only needed by the adapters that use them.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any, Dict
+
+#: name -> module that defines it. Add new adapters here (one line each).
+_LAZY: Dict[str, str] = {
+    # observation.py: the paper's operation C (frozen [CLS] per view/frame, fusion, proprio)
+    "ObservationEncoder": "stp_hub.adapters.observation",
+    "fuse_history": "stp_hub.adapters.observation",
+    "fused_dim": "stp_hub.adapters.observation",
+    # cache.py: precomputed features for behaviour cloning
+    "FeatureCache": "stp_hub.adapters.cache",
+    "DemoFeatureDataset": "stp_hub.adapters.cache",
+    "StaleCacheError": "stp_hub.adapters.cache",
+    "find_episodes": "stp_hub.adapters.cache",
+    # bc.py: CortexBench's BatchNormMLP and its training loop
+    "BatchNormMLP": "stp_hub.adapters.bc",
+    "train_bc": "stp_hub.adapters.bc",
+    # gym.py (needs the "gym" extra: pip install "stp-hub[gym]")
+    "STPObservation": "stp_hub.adapters.gym",
+    "STPVectorObservation": "stp_hub.adapters.gym",
+    # act.py: LeRobot ACT backbone ({"feature_map": (B, C, h, w)}) and the swap
+    "STPBackbone": "stp_hub.adapters.act",
+    "swap_act_backbone": "stp_hub.adapters.act",
+    # vc1.py: VC-1 drop-in (stp_hub.adapters.vc1.load_model -> model, dim, transform, metadata)
+    "VC1Transform": "stp_hub.adapters.vc1",
+}
+
+__all__ = sorted(_LAZY)
+
+
+def __getattr__(name: str) -> Any:
+    module = _LAZY.get(name)
+    if module is None:
+        raise AttributeError(f"module 'stp_hub.adapters' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
+
+
+def __dir__() -> list:
+    return sorted(set(globals()) | set(_LAZY))

@@ -1,0 +1,668 @@
+"""Precomputed frozen features for behaviour cloning: computed once, on disk, never silently stale.
+
+With a frozen encoder, BC only ever needs each demonstration frame's [CLS] feature, so
+CortexBench embeds the demos once and trains the policy head on the embeddings. A
+:class:`FeatureCache` does that on disk, so the (slow) encoder pass survives across runs:
+
+* episodes are ``.npz`` files (``images`` ``(T, H, W, 3)`` uint8, optional ``actions``
+  ``(T, A)`` and ``proprio`` ``(T, P)``; several views as several image keys), ``.npy`` files
+  (images only), or image folders (one per episode, frames sorted naturally, optional
+  ``actions.npy`` / ``proprio.npy`` inside);
+* features go to one safetensors file per episode (``(T, V, D)`` float32 plus the episode's
+  actions and proprio, and in its metadata the cache key and the input's fingerprint), each
+  written atomically, plus a ``manifest.json`` index; an interrupted build (even a killed one)
+  keeps its finished episodes, and the next build resumes from them;
+* the cache key covers the weights (their loader identity, or a sha256 of the state dict),
+  the architecture, the data config, the dtype and the image keys, and every episode records
+  its input's fingerprint (size + mtime_ns, or a content hash). A mismatch is reported as
+  stale: ``on_stale="rebuild"`` recomputes what is stale, ``on_stale="error"`` raises
+  :class:`StaleCacheError` naming each difference.
+
+:class:`DemoFeatureDataset` then serves ``(features, proprio, action)`` windows: the
+``frames`` most recent steps' features ``(V, frames, D)`` (padded at an episode's start by
+repeating its first frame, as CortexBench does), the current proprio and the current action.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import Dataset
+
+from ..errors import STPHubError
+
+logger = logging.getLogger(__name__)
+
+PathLike = Union[str, "os.PathLike[str]"]
+FORMAT_VERSION = 1
+MANIFEST_NAME = "manifest.json"
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
+ARRAY_SUFFIXES = (".npz", ".npy")
+_FOLDER_ARRAYS = ("actions", "proprio")
+#: The manifest is rewritten at most this often while building (and always at the end or on
+#: an interruption); episode files carry their own metadata, so even a killed build resumes.
+MANIFEST_INTERVAL_S = 2.0
+
+
+class StaleCacheError(STPHubError, ValueError):
+    """The cache on disk was built from other weights, data config or input files."""
+
+
+# ---------------------------------------------------------------------------- helpers
+def natural_key(name: str) -> List[Any]:
+    """Sort key that puts ``frame2`` before ``frame10``."""
+    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
+
+
+def _image_files(folder: Path) -> List[Path]:
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def find_episodes(root: PathLike) -> List[Path]:
+    """The episodes under ``root``: its ``.npz``/``.npy`` files and image folders, naturally sorted."""
+    root = Path(root).expanduser()
+    if not root.is_dir():
+        raise FileNotFoundError(f"no episode folder at {root}")
+    found = [p for p in root.iterdir()
+             if (p.is_file() and p.suffix.lower() in ARRAY_SUFFIXES) or (p.is_dir() and _image_files(p))]
+    if not found:
+        if _image_files(root):
+            raise ValueError(f"{root} holds image files directly: it looks like one episode, not a folder of "
+                             f"episodes; pass it as a list, e.g. cache.build([{str(root)!r}])")
+        raise ValueError(f"no episodes in {root}: expected .npz/.npy files or folders of images")
+    return sorted(found, key=lambda p: natural_key(p.name))
+
+
+def state_dict_sha256(module: nn.Module) -> str:
+    """sha256 over every tensor's name, dtype, shape and bytes, in key order."""
+    h = hashlib.sha256()
+    for k, t in sorted(module.state_dict().items()):
+        t = t.detach()
+        h.update(f"{k}|{t.dtype}|{tuple(t.shape)}\n".encode())
+        h.update(t.to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy())
+    return h.hexdigest()
+
+
+def _weights_version(module: nn.Module) -> Tuple:
+    """Changes whenever a tensor is replaced or modified in place (torch's version counter)."""
+    return tuple((k, id(t), getattr(t, "_version", None)) for k, t in module.state_dict(keep_vars=True).items())
+
+
+def input_fingerprint(path: Path, mode: str = "stat") -> Dict[str, Any]:
+    """What identifies an episode's input: size + mtime_ns per file, or a content sha256."""
+    from ..hub import sha256_file
+
+    files = [path] if path.is_file() else sorted(
+        (p for p in path.iterdir() if p.is_file() and (p.suffix.lower() in IMAGE_SUFFIXES or p.stem in _FOLDER_ARRAYS)),
+        key=lambda p: p.name)
+    h = hashlib.sha256()
+    total = 0
+    for f in files:
+        st = f.stat()
+        total += st.st_size
+        stamp = sha256_file(f) if mode == "content" else f"{st.st_size}:{st.st_mtime_ns}"
+        h.update(f"{f.name}|{stamp}\n".encode())
+    return {"mode": mode, "files": len(files), "bytes": total, "digest": h.hexdigest()}
+
+
+@dataclass
+class Episode:
+    """One demonstration as arrays: per-view images ``(T, H, W, 3)``, optional actions/proprio."""
+
+    images: List[np.ndarray]
+    actions: Optional[np.ndarray] = None
+    proprio: Optional[np.ndarray] = None
+
+    @property
+    def length(self) -> int:
+        return int(self.images[0].shape[0])
+
+
+def _as_2d(a: np.ndarray, name: str, length: int, where: str) -> np.ndarray:
+    a = np.asarray(a)
+    if a.ndim == 1:
+        a = a[:, None]
+    if a.ndim != 2:
+        raise ValueError(f"{where}: {name} must have shape (T, {name[0].upper()}), got {a.shape}")
+    if a.shape[0] != length:
+        raise ValueError(f"{where}: {name} has {a.shape[0]} rows but the episode has {length} frames")
+    if not np.issubdtype(a.dtype, np.number):
+        raise ValueError(f"{where}: {name} must be numeric, got dtype {a.dtype}")
+    return a.astype(np.float32)
+
+
+def _check_frames(a: np.ndarray, where: str) -> np.ndarray:
+    if a.ndim != 4 or a.shape[-1] != 3:
+        raise ValueError(f"{where}: images must be (T, H, W, 3) RGB, got shape {a.shape}")
+    if a.shape[0] == 0:
+        raise ValueError(f"{where}: the episode has no frames")
+    if a.dtype != np.uint8 and not np.issubdtype(a.dtype, np.floating):
+        raise ValueError(f"{where}: images must be uint8 (0-255) or float in [0, 1], got dtype {a.dtype}")
+    return a
+
+
+def read_episode(path: PathLike, image_keys: Sequence[str] = ("images",)) -> Episode:
+    """Load one episode from an ``.npz``/``.npy`` file or an image folder."""
+    path = Path(path)
+    where = str(path)
+    if path.is_dir():
+        if len(image_keys) != 1:
+            raise ValueError(f"{where}: an image folder holds one view, but image_keys={list(image_keys)}; "
+                             "store multi-view episodes as .npz files with one key per view")
+        from ..transforms import load_image
+
+        files = _image_files(path)
+        if not files:
+            raise ValueError(f"{where}: no image files ({', '.join(IMAGE_SUFFIXES)})")
+        frames = [np.asarray(load_image(f)) for f in files]
+        sizes = {f.shape for f in frames}
+        if len(sizes) > 1:
+            raise ValueError(f"{where}: frames have different sizes {sorted(sizes)}; resize them to one size")
+        images = _check_frames(np.stack(frames), where)
+        extra = {k: np.load(path / f"{k}.npy", allow_pickle=False) for k in _FOLDER_ARRAYS if (path / f"{k}.npy").is_file()}
+        arrays = [images]
+    elif path.suffix.lower() == ".npy":
+        if len(image_keys) != 1:
+            raise ValueError(f"{where}: a .npy file holds one view, but image_keys={list(image_keys)}")
+        arrays = [_check_frames(np.load(path, allow_pickle=False), where)]
+        extra = {}
+    elif path.suffix.lower() == ".npz":
+        with np.load(path, allow_pickle=False) as z:
+            missing = [k for k in image_keys if k not in z.files]
+            if missing:
+                raise ValueError(f"{where}: no array named {missing[0]!r} (has {sorted(z.files)}); "
+                                 "pass image_keys=(...) naming the image arrays")
+            arrays = [_check_frames(z[k], f"{where}[{k}]") for k in image_keys]
+            extra = {k: z[k] for k in _FOLDER_ARRAYS if k in z.files}
+    elif not path.exists():
+        raise FileNotFoundError(f"no episode at {where}")
+    else:
+        raise ValueError(f"{where}: unsupported episode format; use .npz, .npy or a folder of images")
+    lengths = {a.shape[0] for a in arrays}
+    if len(lengths) > 1:
+        raise ValueError(f"{where}: views have different numbers of frames {sorted(lengths)}")
+    t = arrays[0].shape[0]
+    return Episode(arrays, *(None if k not in extra else _as_2d(extra[k], k, t, where) for k in _FOLDER_ARRAYS))
+
+
+def _describe_key_change(old: Mapping[str, Any], new: Mapping[str, Any]) -> List[str]:
+    names = {"weights": "the encoder weights", "arch": "the architecture", "data_config": "the data config",
+             "dtype": "the encoder dtype", "encoder": "the encoder class", "image_keys": "the image keys", "format_version": "the cache format"}
+    out = []
+    for k in sorted(set(old) | set(new)):
+        a, b = old.get(k), new.get(k)
+        if a == b:
+            continue
+        if isinstance(a, dict) and isinstance(b, dict):
+            diffs = ", ".join(f"{f}: {a.get(f)!r} -> {b.get(f)!r}" for f in sorted(set(a) | set(b)) if a.get(f) != b.get(f))
+            out.append(f"{names.get(k, k)} changed ({diffs})")
+        else:
+            out.append(f"{names.get(k, k)} changed ({a!r} -> {b!r})")
+    return out
+
+
+def _key_hash(key: Mapping[str, Any]) -> str:
+    return hashlib.sha256(json.dumps(key, sort_keys=True).encode()).hexdigest()
+
+
+@dataclass
+class BuildReport:
+    """What :meth:`FeatureCache.build` did."""
+
+    cache_dir: Path
+    computed: List[str] = field(default_factory=list)
+    reused: List[str] = field(default_factory=list)
+    stale: List[str] = field(default_factory=list)  # why something was rebuilt
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.computed) + len(self.reused)
+
+
+# ---------------------------------------------------------------------------- the cache
+class FeatureCache:
+    """Frozen [CLS] features of demonstration episodes, cached in ``cache_dir``.
+
+    Args:
+        encoder: the frozen encoder (an :class:`~stp_hub.STPEncoder`).
+        cache_dir: where ``manifest.json`` and one ``.safetensors`` file per episode live.
+        image_keys: the image arrays of an ``.npz`` episode, one per camera view.
+        batch_size: images per encoder call.
+        on_stale: ``"rebuild"`` (recompute what is stale) or ``"error"`` (raise :class:`StaleCacheError`).
+        weights_identity: ``"auto"`` uses the loader's ``source_info["identity"]`` for a frozen
+            encoder that has one and hashes the state dict otherwise; ``"hash"`` always hashes
+            (use it if you modify a loaded encoder's weights in place).
+        inputs: ``"stat"`` fingerprints input files by size + mtime_ns, ``"content"`` by sha256.
+        progress: show a tqdm bar while building.
+    """
+
+    def __init__(self, encoder: nn.Module, cache_dir: PathLike, *, image_keys: Sequence[str] = ("images",),
+                 batch_size: int = 64, on_stale: str = "rebuild", weights_identity: str = "auto",
+                 inputs: str = "stat", progress: bool = True) -> None:
+        from .observation import ObservationEncoder
+
+        if on_stale not in ("rebuild", "error"):
+            raise ValueError(f"on_stale must be 'rebuild' or 'error', got {on_stale!r}")
+        if weights_identity not in ("auto", "hash"):
+            raise ValueError(f"weights_identity must be 'auto' or 'hash', got {weights_identity!r}")
+        if inputs not in ("stat", "content"):
+            raise ValueError(f"inputs must be 'stat' or 'content', got {inputs!r}")
+        if batch_size < 1:
+            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        if isinstance(image_keys, str) or not image_keys:
+            raise ValueError(f"image_keys must be a non-empty sequence of names, got {image_keys!r}")
+        self.encoder = encoder
+        # Features are computed by the same code as the online path, so cached and live agree.
+        self._frames = ObservationEncoder(encoder)
+        self.cache_dir = Path(cache_dir).expanduser()
+        self.image_keys = tuple(image_keys)
+        self.batch_size = int(batch_size)
+        self.on_stale = on_stale
+        self.weights_identity = weights_identity
+        self.inputs = inputs
+        self.progress = progress
+        self._weights_memo: Optional[Tuple[Tuple, str]] = None
+
+    # ------------------------------------------------------------------ key
+    def weights_id(self) -> str:
+        """The weights' identity (computed once per weight version: hashing ViT-B takes ~1 s)."""
+        info = getattr(self.encoder, "source_info", None) or {}
+        frozen = self._frames.encoder_frozen
+        if self.weights_identity == "auto" and info.get("identity") and frozen:
+            return f"source:{info['identity']}"
+        version = _weights_version(self.encoder)
+        if self._weights_memo is None or self._weights_memo[0] != version:
+            self._weights_memo = (version, f"sha256:{state_dict_sha256(self.encoder)}")
+        return self._weights_memo[1]
+
+    @property
+    def key(self) -> Dict[str, Any]:
+        """Everything the cached features depend on, apart from the input files."""
+        arch = getattr(self.encoder, "arch", None)
+        dtype = getattr(self.encoder, "dtype", None) or next(self.encoder.parameters()).dtype
+        return {
+            "format_version": FORMAT_VERSION,
+            "encoder": type(self.encoder).__name__,
+            "weights": self.weights_id(),
+            "arch": arch.to_dict() if hasattr(arch, "to_dict") else None,
+            "data_config": self.encoder.data_config.to_dict(),
+            "dtype": str(dtype),
+            "image_keys": list(self.image_keys),
+        }
+
+    # ------------------------------------------------------------------ manifest
+    @property
+    def manifest_path(self) -> Path:
+        return self.cache_dir / MANIFEST_NAME
+
+    def read_manifest(self) -> Optional[Dict[str, Any]]:
+        return _read_manifest(self.cache_dir)
+
+    def _write_manifest(self, m: Mapping[str, Any]) -> None:
+        from ..checkpoints import atomic_write_bytes
+
+        atomic_write_bytes(self.manifest_path, (json.dumps(m, indent=1, sort_keys=True) + "\n").encode())
+
+    def _entry_file(self, source: Path) -> str:
+        stem = re.sub(r"[^A-Za-z0-9_.-]+", "_", source.stem)[:40] or "episode"
+        return f"{stem}-{hashlib.sha256(str(source).encode()).hexdigest()[:12]}.safetensors"
+
+    @staticmethod
+    def _resolve(episodes: Union[PathLike, Iterable[PathLike]]) -> List[Path]:
+        if isinstance(episodes, (str, os.PathLike)):
+            paths = find_episodes(episodes)
+        else:
+            paths = [Path(p).expanduser() for p in episodes]
+        if not paths:
+            raise ValueError("no episodes given")
+        paths = [p.resolve() for p in paths]
+        dup = {p for p in paths if paths.count(p) > 1}
+        if dup:
+            raise ValueError(f"episode listed more than once: {sorted(map(str, dup))[0]}")
+        return paths
+
+    # ------------------------------------------------------------------ checking
+    def problems(self, episodes: Union[PathLike, Iterable[PathLike], None] = None) -> List[str]:
+        """Why the cache does not match the encoder and inputs (empty: fresh and complete).
+
+        ``episodes`` defaults to the episodes of the last build.
+        """
+        m = self.read_manifest()
+        if m is None:
+            return [f"no feature cache in {self.cache_dir} (run build(...))"]
+        out = _describe_key_change(m.get("key", {}), self.key)
+        paths = self._resolve(episodes) if episodes is not None else [Path(p) for p in m.get("order", [])]
+        if episodes is None and not m.get("complete"):
+            out.append("the last build did not finish (run build(...) to resume it)")
+        for p in paths:
+            entry = m["episodes"].get(str(p))
+            if entry is None:
+                out.append(f"{p}: not cached")
+            elif not p.exists():
+                out.append(f"{p}: the input no longer exists")
+            elif entry.get("input") != input_fingerprint(p, self.inputs):
+                out.append(f"{p}: the input changed since it was cached")
+            elif not (self.cache_dir / entry["file"]).is_file():
+                out.append(f"{p}: its feature file {entry['file']} is missing")
+        return out
+
+    def _stale_error(self, reasons: List[str]) -> StaleCacheError:
+        listed = "\n  - ".join(reasons)
+        return StaleCacheError(f"the feature cache in {self.cache_dir} is stale:\n  - {listed}\n"
+                               "Rebuild it with FeatureCache(..., on_stale='rebuild').build(episodes), "
+                               "or use another cache_dir.")
+
+    # ------------------------------------------------------------------ building
+    def build(self, episodes: Union[PathLike, Iterable[PathLike]], *, progress: Optional[bool] = None) -> BuildReport:
+        """Compute the features of every episode that is not cached yet (or is stale).
+
+        ``episodes``: a folder of episodes (see :func:`find_episodes`) or a list of paths.
+        Finished episodes are kept if the build is interrupted; running it again resumes.
+        """
+        from tqdm.auto import tqdm
+
+        from ..checkpoints import save_safetensors_atomic
+
+        paths = self._resolve(episodes)
+        key = self.key
+        khash = _key_hash(key)
+        report = BuildReport(self.cache_dir)
+        m = self.read_manifest()
+        if m is not None and m.get("key") != key:
+            reasons = _describe_key_change(m.get("key", {}), key)
+            if self.on_stale == "error":
+                raise self._stale_error(reasons)
+            logger.info("feature cache %s is stale (%s): rebuilding", self.cache_dir, "; ".join(reasons))
+            report.stale += reasons
+            self._remove_files(m, keep=())
+            m = None
+        if m is None:
+            m = {"format_version": FORMAT_VERSION, "key": key, "key_hash": khash, "episodes": {}, "order": []}
+        m["complete"] = False
+
+        todo: List[Tuple[Path, Dict[str, Any]]] = []
+        stale_inputs = []
+        for p in paths:
+            if not p.exists():
+                raise FileNotFoundError(f"no episode at {p}")
+            fp = input_fingerprint(p, self.inputs)
+            entry = m["episodes"].get(str(p))
+            if entry is not None and entry.get("input") == fp and (self.cache_dir / entry["file"]).is_file():
+                report.reused.append(str(p))
+                continue
+            found = self._recover_entry(p, fp, khash)
+            if found is not None:  # written by a build that died before it updated the manifest
+                m["episodes"][str(p)] = found
+                report.reused.append(str(p))
+                continue
+            if entry is not None and entry.get("input") != fp:
+                stale_inputs.append(f"{p}: the input changed since it was cached")
+            todo.append((p, fp))
+        if stale_inputs:
+            if self.on_stale == "error":
+                raise self._stale_error(stale_inputs)
+            report.stale += stale_inputs
+
+        self.cache_dir.mkdir(parents=True, exist_ok=True)
+        self._write_manifest(m)
+        show = self.progress if progress is None else progress
+        bar = tqdm(total=len(todo), desc="caching features", unit="episode", disable=not show or not todo)
+        pending: List[Tuple[Path, Dict[str, Any], Episode]] = []
+        last_write = [time.monotonic()]
+
+        def flush() -> None:
+            # Short episodes are encoded together (one encoder call per batch_size frames);
+            # each episode is still written, and recorded, on its own.
+            for (p, fp, ep), feats in zip(pending, self._encode_many([e for _, _, e in pending])):
+                tensors = {"features": feats}
+                if ep.actions is not None:
+                    tensors["actions"] = torch.from_numpy(ep.actions)
+                if ep.proprio is not None:
+                    tensors["proprio"] = torch.from_numpy(ep.proprio)
+                name = self._entry_file(p)
+                save_safetensors_atomic(tensors, self.cache_dir / name, {
+                    "stp_hub_feature_cache": str(FORMAT_VERSION), "key_hash": khash, "source": str(p),
+                    "input": json.dumps(fp, sort_keys=True)})
+                m["episodes"][str(p)] = _entry(name, fp, tensors)
+                report.computed.append(str(p))
+                bar.update(1)
+            pending.clear()
+            if time.monotonic() - last_write[0] > MANIFEST_INTERVAL_S:
+                self._write_manifest(m)
+                last_write[0] = time.monotonic()
+
+        try:
+            for p, fp in todo:
+                try:
+                    ep = read_episode(p, self.image_keys)
+                except BaseException:
+                    flush()  # keep the episodes read before the bad one
+                    raise
+                pending.append((p, fp, ep))
+                if sum(e.length * len(e.images) for _, _, e in pending) >= self.batch_size:
+                    flush()
+            flush()
+        finally:
+            bar.close()
+            self._write_manifest(m)  # an interrupted build keeps every episode it finished
+
+        keep = {str(p) for p in paths}
+        self._remove_files(m, keep=keep)
+        m["episodes"] = {k: v for k, v in m["episodes"].items() if k in keep}
+        m["order"] = [str(p) for p in paths]
+        m["complete"] = True
+        self._write_manifest(m)
+        return report
+
+    def _recover_entry(self, source: Path, fp: Dict[str, Any], khash: str) -> Optional[Dict[str, Any]]:
+        """The manifest entry of an existing feature file for ``source``, if it is current."""
+        from safetensors import safe_open
+
+        name = self._entry_file(source)
+        path = self.cache_dir / name
+        if not path.is_file():
+            return None
+        try:
+            with safe_open(str(path), framework="pt") as f:
+                meta = f.metadata() or {}
+                if meta.get("key_hash") != khash or json.loads(meta.get("input", "null")) != fp:
+                    return None
+                shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+        except Exception:  # unreadable or torn: recompute it
+            return None
+        return _entry(name, fp, shapes)
+
+    def _remove_files(self, m: Mapping[str, Any], keep: Iterable[str]) -> None:
+        keep = set(keep)
+        for src, entry in m.get("episodes", {}).items():
+            if src not in keep:
+                try:
+                    (self.cache_dir / entry["file"]).unlink()
+                except (OSError, KeyError):
+                    pass
+
+    def _encode_many(self, episodes: List[Episode]) -> List[torch.Tensor]:
+        """``(T, V, D)`` float32 CPU features of each episode, in ``batch_size`` encoder calls."""
+        items = [torch.from_numpy(np.ascontiguousarray(im)).permute(0, 3, 1, 2) for ep in episodes for im in ep.images]
+        outs: List[Optional[torch.Tensor]] = [None] * len(items)
+        groups: Dict[Tuple, List[int]] = {}
+        for i, x in enumerate(items):  # frames of one size and dtype can share a batch
+            groups.setdefault((tuple(x.shape[1:]), x.dtype), []).append(i)
+        bs = self.batch_size
+        for idx in groups.values():
+            frames = torch.cat([items[i] for i in idx], 0)
+            feats = torch.cat([self._frames.encode_frames(frames[j:j + bs]).cpu() for j in range(0, len(frames), bs)])
+            for i, f in zip(idx, feats.split([items[i].shape[0] for i in idx])):
+                outs[i] = f
+        result, k = [], 0
+        for ep in episodes:
+            v = len(ep.images)
+            result.append(torch.stack(outs[k:k + v], 1).contiguous())  # type: ignore[misc]
+            k += v
+        return result
+
+    # ------------------------------------------------------------------ reading
+    def load(self) -> List[Dict[str, torch.Tensor]]:
+        """The cached episodes (``features``, ``actions``, ``proprio``), in build order.
+
+        The cache is checked first: a stale cache is rebuilt (``on_stale="rebuild"``) or
+        raises :class:`StaleCacheError`.
+        """
+        reasons = self.problems()
+        if reasons:
+            m = self.read_manifest()
+            if m is None or not m.get("order"):
+                raise FileNotFoundError(f"no feature cache in {self.cache_dir}: build it with "
+                                        "FeatureCache(...).build(episodes)")
+            if self.on_stale == "error":
+                raise self._stale_error(reasons)
+            self.build(m["order"])
+        m = self.read_manifest()
+        assert m is not None
+        return [_read_entry(self.cache_dir, m["episodes"][src], _key_hash(self.key)) for src in m["order"]]
+
+    def dataset(self, frames: int = 1, **kwargs: Any) -> "DemoFeatureDataset":
+        """A :class:`DemoFeatureDataset` over the (checked) cache."""
+        return DemoFeatureDataset(self, frames=frames, **kwargs)
+
+
+def _entry(name: str, fp: Dict[str, Any], tensors: Mapping[str, Any]) -> Dict[str, Any]:
+    """A manifest entry from an episode file's tensors (or their shapes)."""
+    shape = lambda k: tuple(getattr(tensors[k], "shape", tensors[k]))  # noqa: E731
+    t, v, d = shape("features")
+    return {"file": name, "input": fp, "length": t, "views": v, "feature_dim": d,
+            "has_actions": "actions" in tensors, "has_proprio": "proprio" in tensors}
+
+
+def _read_manifest(cache_dir: Path) -> Optional[Dict[str, Any]]:
+    path = cache_dir / MANIFEST_NAME
+    try:
+        m = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as e:
+        logger.warning("unreadable cache manifest %s (%s): treating the cache as empty", path, e)
+        return None
+    return m if isinstance(m, dict) and isinstance(m.get("episodes"), dict) else None
+
+
+def _read_entry(cache_dir: Path, entry: Mapping[str, Any], key_hash: Optional[str]) -> Dict[str, torch.Tensor]:
+    from safetensors import safe_open
+
+    path = cache_dir / entry["file"]
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+        if key_hash is not None and meta.get("key_hash") != key_hash:
+            raise StaleCacheError(f"{path} was written for another encoder/data config than its manifest says; "
+                                  "delete the cache folder and build it again")
+        return {k: f.get_tensor(k) for k in f.keys()}
+
+
+# ---------------------------------------------------------------------------- dataset
+class DemoFeatureDataset(Dataset):
+    """``(features (V, frames, D), proprio (P,), action (A,))`` BC samples from a feature cache.
+
+    ``features[:, -1]`` is the current step; earlier slots hold the previous steps, and at an
+    episode's start the first frame is repeated (CortexBench's padding). ``proprio`` is empty
+    (``P = 0``) if the episodes have none.
+
+    ``source``: a :class:`FeatureCache` (checked against its encoder) or a cache folder
+    (read as it is; no encoder to check it against).
+    """
+
+    def __init__(self, source: Union[FeatureCache, PathLike], frames: int = 1, *, require_actions: bool = True) -> None:
+        if not isinstance(frames, int) or frames < 1:
+            raise ValueError(f"frames must be an integer >= 1, got {frames!r}")
+        self.frames = frames
+        if isinstance(source, FeatureCache):
+            episodes = source.load()
+        else:
+            cache_dir = Path(source).expanduser()
+            m = _read_manifest(cache_dir)
+            if m is None:
+                raise FileNotFoundError(f"no feature cache in {cache_dir} (build one with FeatureCache(...).build(...))")
+            if not m.get("complete"):
+                raise StaleCacheError(f"the feature cache in {cache_dir} is incomplete (an interrupted build); "
+                                      "run FeatureCache(...).build(...) again to finish it")
+            episodes = [_read_entry(cache_dir, m["episodes"][s], m.get("key_hash")) for s in m["order"]]
+        if not episodes:
+            raise ValueError("the feature cache holds no episodes")
+        self._setup(episodes, require_actions)
+
+    def _setup(self, episodes: List[Dict[str, torch.Tensor]], require_actions: bool) -> None:
+        shapes = {tuple(e["features"].shape[1:]) for e in episodes}
+        if len(shapes) > 1:
+            raise ValueError(f"episodes have different feature shapes (V, D): {sorted(shapes)}")
+        has_a = [("actions" in e) for e in episodes]
+        has_p = [("proprio" in e) for e in episodes]
+        if require_actions and not all(has_a):
+            raise ValueError(f"{has_a.count(False)} episode(s) have no actions; BC needs them: store them in the "
+                             "npz under 'actions' (or as actions.npy inside an image folder)")
+        if any(has_p) and not all(has_p):
+            raise ValueError("some episodes have proprio and some do not; give every episode proprio or none")
+        lengths = [int(e["features"].shape[0]) for e in episodes]
+        self.episode_lengths: List[int] = lengths
+        self.features = torch.cat([e["features"].float() for e in episodes], 0)  # (N, V, D)
+        n = self.features.shape[0]
+        self.actions = (torch.cat([e["actions"].float() for e in episodes], 0) if all(has_a)
+                        else torch.zeros(n, 0))
+        self.proprio = (torch.cat([e["proprio"].float() for e in episodes], 0) if all(has_p)
+                        else torch.zeros(n, 0))
+        starts = torch.tensor([0] + lengths[:-1]).cumsum(0)
+        self._start = torch.repeat_interleave(starts, torch.tensor(lengths))  # episode start of every step
+        self._offsets = torch.arange(self.frames) - (self.frames - 1)
+
+    # ------------------------------------------------------------------ shape info
+    @property
+    def views(self) -> int:
+        return int(self.features.shape[1])
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.features.shape[2])
+
+    @property
+    def proprio_dim(self) -> int:
+        return int(self.proprio.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.actions.shape[1])
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_lengths)
+
+    def __len__(self) -> int:
+        return int(self.features.shape[0])
+
+    # ------------------------------------------------------------------ samples
+    def windows(self, index: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Batched samples: ``(B, V, frames, D)``, ``(B, P)``, ``(B, A)`` for step indices ``(B,)``."""
+        index = torch.as_tensor(index, dtype=torch.long)
+        if index.numel() and (index.min() < -len(self) or index.max() >= len(self)):
+            raise IndexError(f"index out of range for a dataset of {len(self)} steps")
+        index = index % len(self)
+        src = torch.maximum(index[:, None] + self._offsets, self._start[index][:, None])  # (B, frames)
+        feats = self.features[src].permute(0, 2, 1, 3)  # (B, frames, V, D) -> (B, V, frames, D)
+        return feats, self.proprio[index], self.actions[index]
+
+    def __getitem__(self, i: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f, p, a = self.windows(torch.tensor([int(i)]))
+        return f[0], p[0], a[0]
+
+
+__all__: Sequence[str] = ("FeatureCache", "DemoFeatureDataset", "StaleCacheError", "BuildReport", "Episode",
+                          "find_episodes", "read_episode", "input_fingerprint", "state_dict_sha256", "natural_key")
