@@ -32,6 +32,23 @@ _LAZY = {
     "unpatchify": "stp_hub.pretrain.masking",
     "masked_mse": "stp_hub.pretrain.masking",
     "pixel_target": "stp_hub.pretrain.masking",
+    "TrainConfig": "stp_hub.pretrain.engine",
+    "Trainer": "stp_hub.pretrain.engine",
+    "train": "stp_hub.pretrain.engine",
+    "ConfigError": "stp_hub.pretrain.engine",
+    "resolve_arch": "stp_hub.pretrain.engine",
+    "config_for_resume": "stp_hub.pretrain.engine",
+    "build_optimizer": "stp_hub.pretrain.optim",
+    "param_groups": "stp_hub.pretrain.optim",
+    "cosine_lr": "stp_hub.pretrain.optim",
+    "absolute_lr": "stp_hub.pretrain.optim",
+    "find_checkpoint": "stp_hub.pretrain.checkpointing",
+    "load_checkpoint": "stp_hub.pretrain.checkpointing",
+    "export_encoder": "stp_hub.pretrain.export",
+    "write_published_pth": "stp_hub.pretrain.export",
+    "load_model_from_checkpoint": "stp_hub.pretrain.export",
+    "render_prediction_grid": "stp_hub.pretrain.visualize",
+    "prediction_panels": "stp_hub.pretrain.visualize",
 }
 
 __all__ = sorted(_LAZY)

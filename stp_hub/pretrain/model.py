@@ -83,7 +83,9 @@ class CrossAttention(nn.Module):
 
     ``kv`` is one ``Linear(dim, 2*dim)`` whose output is split into k (first ``dim``
     channels) then v, each into heads, like timm's fused ``qkv``. Uses
-    ``scaled_dot_product_attention`` so the fused kernels run on GPU.
+    ``scaled_dot_product_attention`` so the fused kernels run on GPU; ``fused_attn = False``
+    (timm's switch, set by the training engine on CPU) computes ``softmax(q k^T / sqrt(d)) v``
+    explicitly, which PyTorch's CPU kernels run much faster for these short sequences.
     """
 
     def __init__(self, dim: int, num_heads: int, qkv_bias: bool = True) -> None:
@@ -95,13 +97,17 @@ class CrossAttention(nn.Module):
         self.q = nn.Linear(dim, dim, bias=qkv_bias)
         self.kv = nn.Linear(dim, 2 * dim, bias=qkv_bias)
         self.proj = nn.Linear(dim, dim)
+        self.fused_attn = True
 
     def forward(self, x: torch.Tensor, ctx: torch.Tensor) -> torch.Tensor:
         b, lq, c = x.shape
         lk = ctx.shape[1]
         q = self.q(x).reshape(b, lq, self.num_heads, self.head_dim).transpose(1, 2)
         k, v = self.kv(ctx).reshape(b, lk, 2, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
-        out = F.scaled_dot_product_attention(q, k, v)
+        if self.fused_attn:
+            out = F.scaled_dot_product_attention(q, k, v)
+        else:
+            out = ((q * self.head_dim ** -0.5) @ k.transpose(-2, -1)).softmax(dim=-1) @ v
         return self.proj(out.transpose(1, 2).reshape(b, lq, c))
 
 

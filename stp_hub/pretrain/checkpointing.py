@@ -1,0 +1,248 @@
+"""Atomic, safely loadable training checkpoints of ``stp-pretrain`` runs, and resuming.
+
+A checkpoint is the authors' training-checkpoint container plus the resume state:
+
+``{'model': 434 tensors in the published layout, 'optimizer', 'scaler', 'epoch', 'args'
+(a plain dict), 'embed_dim', 'depth', 'num_heads', 'patch_size', 'stp_pretrain': {...}}``
+
+so every checkpoint of a run is also a valid published-layout file
+(:func:`stp_hub.checkpoints.read_checkpoint` reads it as a ``"training"`` container and,
+thanks to the four architecture keys, recovers the architecture, head count included).
+``stp_pretrain`` holds the global step, the data position (epoch, step within the epoch,
+samples consumed), the per-rank RNG states (torch, CUDA, numpy, python) stored as tensors
+and lists, and the model options. Nothing in the file needs more than
+``torch.load(weights_only=True)``.
+
+Files are written to a hidden temp file in the run directory, fsynced, renamed over the
+target, and the directory is fsynced: a run killed at any moment leaves either the old or
+the new file, never a partial one. Leftover temp files are ignored and cleaned up.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import random
+import re
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
+
+import numpy as np
+import torch
+
+from ..errors import CheckpointError
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["FORMAT_VERSION", "LAST_NAME", "atomic_torch_save", "atomic_link", "capture_rng_state",
+           "restore_rng_state", "checkpoint_name", "list_checkpoints", "find_checkpoint", "load_checkpoint",
+           "is_run_checkpoint", "clean_temp_files", "prune_checkpoints", "is_temp_file"]
+
+PathLike = Union[str, "os.PathLike[str]"]
+FORMAT_VERSION = 1
+LAST_NAME = "last.pth"
+_PERIODIC = re.compile(r"^checkpoint-(\d+)\.pth$")
+_TEMP = re.compile(r"^\..+\.tmp$")
+
+
+# ---------------------------------------------------------------------------- atomic writes
+def _fsync_dir(path: Path) -> None:
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:  # e.g. Windows: directories cannot be opened; rename is still atomic
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def _temp_path(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def is_temp_file(path: PathLike) -> bool:
+    """Whether ``path`` is one of the hidden temp files an interrupted save can leave."""
+    return bool(_TEMP.match(Path(path).name))
+
+
+def atomic_torch_save(obj: Any, path: PathLike) -> Path:
+    """``torch.save`` to a temp file in the same folder, fsync, rename over ``path``, fsync the folder."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = _temp_path(path)
+    try:
+        with open(tmp, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return path
+
+
+def atomic_link(src: PathLike, dst: PathLike) -> Path:
+    """Make ``dst`` a second name of the finished file ``src``, atomically.
+
+    A hard link costs no extra disk or time (a ViT-B checkpoint with optimizer state is ~1.3 GB);
+    where links are not supported the file is copied to a temp file first. Either way ``dst``
+    is replaced by one rename, so a reader sees the old or the new file.
+    """
+    src, dst = Path(src), Path(dst)
+    tmp = _temp_path(dst)
+    try:
+        if tmp.exists():
+            tmp.unlink()
+        try:
+            os.link(src, tmp)
+        except OSError:
+            import shutil
+
+            with open(src, "rb") as fi, open(tmp, "wb") as fo:
+                shutil.copyfileobj(fi, fo, 16 << 20)
+                fo.flush()
+                os.fsync(fo.fileno())
+        os.replace(tmp, dst)
+        _fsync_dir(dst.parent)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+    return dst
+
+
+# ---------------------------------------------------------------------------- RNG states
+def capture_rng_state(device: Optional[torch.device] = None) -> Dict[str, Any]:
+    """This process's RNG states as tensors, lists and numbers (``weights_only``-safe)."""
+    np_state = np.random.get_state()
+    py_state = random.getstate()
+    state: Dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {"kind": str(np_state[0]), "key": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+                  "pos": int(np_state[2]), "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
+        "python": {"version": int(py_state[0]), "state": [int(x) for x in py_state[1]],
+                   "gauss": None if py_state[2] is None else float(py_state[2])},
+        "cuda": None,
+    }
+    if device is not None and device.type == "cuda":
+        state["cuda"] = torch.cuda.get_rng_state(device)
+    return state
+
+
+def restore_rng_state(state: Mapping[str, Any], device: Optional[torch.device] = None) -> None:
+    """Inverse of :func:`capture_rng_state`."""
+    torch.set_rng_state(state["torch"].cpu().to(torch.uint8))
+    n = state["numpy"]
+    np.random.set_state((n["kind"], n["key"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]),
+                         float(n["gauss"])))
+    p = state["python"]
+    random.setstate((int(p["version"]), tuple(int(x) for x in p["state"]), p["gauss"]))
+    if state.get("cuda") is not None and device is not None and device.type == "cuda":
+        torch.cuda.set_rng_state(state["cuda"].cpu().to(torch.uint8), device)
+
+
+# ---------------------------------------------------------------------------- finding and loading
+def checkpoint_name(step: int) -> str:
+    return f"checkpoint-{int(step):08d}.pth"
+
+
+def list_checkpoints(run_dir: PathLike) -> List[Tuple[int, Path]]:
+    """The periodic checkpoints of a run as ``(step, path)``, oldest first (temp files ignored)."""
+    run = Path(run_dir)
+    out = []
+    if run.is_dir():
+        for p in run.iterdir():
+            m = _PERIODIC.match(p.name)
+            if m and p.is_file():
+                out.append((int(m.group(1)), p))
+    return sorted(out)
+
+
+def load_checkpoint(path: PathLike, map_location: Union[str, torch.device] = "cpu",
+                    mmap: bool = False) -> Dict[str, Any]:
+    """Load a file with ``torch.load(weights_only=True)``; errors become one clear :class:`CheckpointError`.
+
+    ``mmap=True`` maps the tensors instead of reading them (cheap when only the metadata is needed).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"no checkpoint at {path}: the path does not exist")
+    try:
+        obj = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
+    except Exception as e:  # noqa: BLE001 - every failure here means "this file cannot resume a run"
+        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
+        raise CheckpointError(f"{path} cannot be loaded safely ({type(e).__name__}: {first}); it is corrupt, "
+                              "truncated, or not a stp-pretrain checkpoint") from None
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path} holds a {type(obj).__name__}, not a checkpoint dict")
+    return obj
+
+
+def is_run_checkpoint(obj: Mapping[str, Any]) -> bool:
+    return isinstance(obj.get("stp_pretrain"), Mapping) and "model" in obj and "optimizer" in obj
+
+
+def find_checkpoint(run_or_file: PathLike) -> Path:
+    """The checkpoint to resume from: the file itself, or the latest readable one of a run dir.
+
+    In a run directory ``last.pth`` and the periodic ``checkpoint-N.pth`` files are ranked by
+    the step they hold (``last.pth`` wins a tie); one that does not load is skipped with a warning.
+    """
+    p = Path(run_or_file).expanduser()
+    if p.is_file():
+        return p
+    if not p.is_dir():
+        raise CheckpointError(f"nothing to resume at {p}: it is neither a checkpoint file nor a run directory")
+    candidates: List[Tuple[int, int, Path]] = [(s, 0, q) for s, q in list_checkpoints(p)]
+    last = p / LAST_NAME
+    if last.is_file():
+        candidates.append((_step_of(last), 1, last))
+    for _step, _tie, q in sorted(candidates, reverse=True):
+        try:
+            obj = load_checkpoint(q, mmap=True)
+        except CheckpointError as e:
+            logger.warning("skipping unreadable checkpoint: %s", e)
+            continue
+        if is_run_checkpoint(obj):
+            return q
+        logger.warning("skipping %s: not a stp-pretrain run checkpoint", q)
+    raise CheckpointError(f"{p} holds no readable checkpoint ({LAST_NAME} or checkpoint-N.pth); "
+                          "start a new run instead of --resume")
+
+
+def _step_of(path: Path) -> int:
+    try:
+        obj = load_checkpoint(path, mmap=True)
+        return int(obj["stp_pretrain"]["step"])
+    except (CheckpointError, KeyError, TypeError, ValueError):
+        return -1
+
+
+# ---------------------------------------------------------------------------- housekeeping
+def clean_temp_files(run_dir: PathLike) -> List[Path]:
+    """Delete the temp files an interrupted save left behind; returns what was removed."""
+    removed = []
+    run = Path(run_dir)
+    if run.is_dir():
+        for p in run.iterdir():
+            if is_temp_file(p) and p.is_file():
+                try:
+                    p.unlink()
+                    removed.append(p)
+                except OSError as e:  # pragma: no cover - permissions
+                    logger.warning("could not remove the stale temp file %s: %s", p, e)
+    return removed
+
+
+def prune_checkpoints(run_dir: PathLike, keep_last: Optional[int]) -> List[Path]:
+    """Keep the newest ``keep_last`` periodic checkpoints (``None``/0: keep all); ``last.pth`` stays."""
+    if not keep_last or keep_last < 1:
+        return []
+    old = list_checkpoints(run_dir)[:-keep_last]
+    for _, p in old:
+        p.unlink(missing_ok=True)
+    return [p for _, p in old]

@@ -1,0 +1,117 @@
+"""AdamW parameter groups and the per-iteration learning-rate schedule of STP pre-training.
+
+The recipe is MAE's (paper Table "hyperparams"): AdamW with betas (0.9, 0.95) and weight
+decay 0.05 on matrices only, ``lr = blr * effective_batch / 256``, linear warmup for
+``warmup_epochs`` then a half-cycle cosine to ``min_lr``, evaluated every optimizer step
+(MAE's ``util/lr_sched.adjust_learning_rate``), not once per epoch.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Dict, Iterable, List, Sequence, Set, Tuple
+
+import torch
+from torch import nn
+
+__all__ = ["absolute_lr", "cosine_lr", "param_groups", "build_optimizer", "set_lr", "PAPER_BETAS",
+           "PAPER_WEIGHT_DECAY", "PAPER_BLR"]
+
+PAPER_BLR = 1.5e-4
+PAPER_WEIGHT_DECAY = 0.05
+PAPER_BETAS: Tuple[float, float] = (0.9, 0.95)
+
+
+def absolute_lr(blr: float, effective_batch: int) -> float:
+    """MAE's linear scaling rule: ``blr * effective_batch / 256``.
+
+    ``effective_batch = batch per process * accumulation steps * world size``; the paper's
+    4096 with blr 1.5e-4 gives 2.4e-3.
+    """
+    if effective_batch < 1:
+        raise ValueError(f"effective batch must be >= 1, got {effective_batch}")
+    return float(blr) * int(effective_batch) / 256.0
+
+
+def cosine_lr(it: float, total: float, warmup: float, lr: float, min_lr: float = 0.0) -> float:
+    """The learning rate at iteration ``it`` (any unit: steps or fractional epochs).
+
+    ``it < warmup``: ``lr * it / warmup``; afterwards
+    ``min_lr + (lr - min_lr) * 0.5 * (1 + cos(pi * (it - warmup) / (total - warmup)))``,
+    exactly MAE's ``adjust_learning_rate``. Past ``total`` it stays at ``min_lr``.
+    """
+    if total <= 0:
+        raise ValueError(f"the schedule needs a positive length, got total={total}")
+    if warmup < 0 or warmup > total:
+        raise ValueError(f"warmup ({warmup}) must be in [0, total={total}]")
+    if it < warmup:
+        return lr * it / warmup
+    if total == warmup or it >= total:
+        return min_lr if it >= total else lr
+    return min_lr + (lr - min_lr) * 0.5 * (1.0 + math.cos(math.pi * (it - warmup) / (total - warmup)))
+
+
+def _no_decay_names(model: nn.Module) -> Set[str]:
+    fn = getattr(model, "no_weight_decay_names", None)
+    if callable(fn):
+        return set(fn())
+    # A generic module: biases, every 1-D tensor (norms) and token-like parameters.
+    return {n for n, p in model.named_parameters() if p.ndim <= 1 or n.endswith(".bias") or n.endswith("_token")}
+
+
+def param_groups(model: nn.Module, weight_decay: float) -> List[Dict[str, Any]]:
+    """Two AdamW groups: ``"decay"`` (matrices) and ``"no_decay"`` (biases, norms, tokens).
+
+    Which names skip decay is the model's own definition (``no_weight_decay_names``). Only
+    trainable parameters are included; the fixed sin-cos tables are buffers, so they are never
+    optimised. Parameters are given as ``(name, tensor)`` pairs, so torch records
+    ``param_names`` in each group (and in the optimizer state dict); each group also carries
+    ``group_name``. Both are plain strings, so the state dict loads with ``weights_only=True``.
+    """
+    skip = _no_decay_names(model)
+    groups: Dict[str, Tuple[List[str], List[torch.Tensor]]] = {"decay": ([], []), "no_decay": ([], [])}
+    for name, p in model.named_parameters():
+        if not p.requires_grad:
+            continue
+        names, params = groups["no_decay" if name in skip else "decay"]
+        names.append(name)
+        params.append(p)
+    return [{"params": list(zip(names, params)), "weight_decay": float(weight_decay) if key == "decay" else 0.0,
+             "group_name": key}
+            for key, (names, params) in groups.items() if params]
+
+
+def build_optimizer(model: nn.Module, lr: float, weight_decay: float = PAPER_WEIGHT_DECAY,
+                    betas: Sequence[float] = PAPER_BETAS, eps: float = 1e-8) -> torch.optim.AdamW:
+    """AdamW over :func:`param_groups` (fused kernel where available). ``lr`` is the peak rate; the
+    schedule sets it per step."""
+    b1, b2 = (float(b) for b in betas)
+    groups = param_groups(model, weight_decay)
+    if not groups:
+        raise ValueError("the model has no trainable parameters (is the encoder frozen?)")
+    try:
+        # The fused kernel (CPU and CUDA): same update, one pass over memory. On CPU it is ~4x
+        # faster than the foreach path for ViT-B's 146 M parameters, which matters at small batches.
+        return torch.optim.AdamW(groups, lr=lr, betas=(b1, b2), eps=eps, weight_decay=weight_decay, fused=True)
+    except (RuntimeError, TypeError, ValueError):  # a device or dtype without the fused kernel
+        groups = param_groups(model, weight_decay)
+        return torch.optim.AdamW(groups, lr=lr, betas=(b1, b2), eps=eps, weight_decay=weight_decay)
+
+
+def set_lr(optimizer: torch.optim.Optimizer, lr: float) -> None:
+    """Set every group's rate (the groups differ only in weight decay)."""
+    for g in optimizer.param_groups:
+        g["lr"] = lr
+
+
+def group_of(optimizer: torch.optim.Optimizer) -> Dict[str, str]:
+    """``parameter name -> group name`` of an optimizer built by :func:`build_optimizer`."""
+    out: Dict[str, str] = {}
+    for g in optimizer.param_groups:
+        for n in g.get("param_names", []):
+            out[n] = g.get("group_name", "?")
+    return out
+
+
+def trainable_names(model: nn.Module) -> Iterable[str]:
+    return (n for n, p in model.named_parameters() if p.requires_grad)
