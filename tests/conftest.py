@@ -44,3 +44,15 @@ def pytest_report_header(config):
     import torch
 
     return f"torch {torch.__version__}, threads {torch.get_num_threads()}, cpus {os.cpu_count()}"
+
+
+@pytest.fixture()
+def one_thread():
+    """One torch thread for tiny models: on 2 shared cores it is faster, and deterministic."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)
+

@@ -21,6 +21,7 @@ from stp_hub.pretrain.checkpointing import load_checkpoint
 from stp_hub.pretrain.cli import main
 from stp_hub.pretrain.engine import resolve_arch
 from stp_hub.pretrain.model import STPPretrainModel, load_pretrain_model
+from _util import write_demo_episodes
 from stp_hub.pretrain.synthetic import make_moving_shapes_episode
 from stp_hub.pretrain.visualize import grid_boxes, label_height, prediction_panels, render_prediction_grid
 
@@ -38,10 +39,7 @@ def cli(*args, timeout=300) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("demos")
-    for i in range(12):
-        np.save(root / f"ep{i:02d}.npy", make_moving_shapes_episode(24, SIZE, SIZE, seed=300 + i))
-    return root
+    return write_demo_episodes(tmp_path_factory.mktemp("demos"), 12, size=SIZE, seed=300)
 
 
 @pytest.fixture(scope="module")

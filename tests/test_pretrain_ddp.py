@@ -20,7 +20,7 @@ import torch
 
 from stp_hub.pretrain.checkpointing import load_checkpoint
 from stp_hub.pretrain.engine import Trainer, TrainConfig, train
-from stp_hub.pretrain.synthetic import make_moving_shapes_episode
+from _util import write_demo_episodes
 
 SIZE = 64
 
@@ -40,20 +40,12 @@ tr.close()
 '''
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("demos")
-    for i in range(12):
-        np.save(root / f"ep{i:02d}.npy", make_moving_shapes_episode(24, SIZE, SIZE, seed=200 + i))
-    return root
+    return write_demo_episodes(tmp_path_factory.mktemp("demos"), 12, size=SIZE, seed=200)
 
 
 def free_port() -> int:

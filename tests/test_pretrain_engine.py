@@ -17,27 +17,18 @@ import torch
 from stp_hub.pretrain.engine import (ConfigError, PairSampler, Trainer, TrainConfig, config_for_resume, mask_noise,
                                      resolve_arch, train)
 from stp_hub.pretrain.optim import absolute_lr, cosine_lr, param_groups
-from stp_hub.pretrain.synthetic import make_moving_shapes_episode
+from _util import write_demo_episodes
 from stp_hub.registry import ArchConfig, DecoderConfig
 
 SIZE = 64
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """The CI machine has 2 shared cores; one thread is faster and deterministic for tiny models."""
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory) -> Path:
-    root = tmp_path_factory.mktemp("demos")
-    for i in range(12):
-        np.save(root / f"ep{i:02d}.npy", make_moving_shapes_episode(24, SIZE, SIZE, seed=i))
-    return root
+    return write_demo_episodes(tmp_path_factory.mktemp("demos"), 12, size=SIZE, seed=0)
 
 
 def tiny_cfg(demos: Path, out: Path, **kw) -> TrainConfig:

@@ -30,12 +30,7 @@ from stp_hub.pretrain.synthetic import make_moving_shapes_episode
 SIZE, FRAMES, INTERVAL = 64, 40, 8
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def write_episodes(root: Path, seeds) -> Path:
