@@ -15,7 +15,7 @@ from stp_hub import Preprocessor, build_encoder
 from stp_hub.adapters import BatchNormMLP, ObservationEncoder, fuse_history
 from stp_hub.registry import ArchConfig, DataConfig
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 TINY = ArchConfig(embed_dim=64, depth=2, num_heads=4)
 

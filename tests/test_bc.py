@@ -14,7 +14,7 @@ from stp_hub import build_encoder
 from stp_hub.adapters import BatchNormMLP, DemoFeatureDataset, FeatureCache, ObservationEncoder, train_bc
 from stp_hub.registry import ArchConfig, DataConfig
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def reference_forward(m: BatchNormMLP, x: torch.Tensor, act=torch.relu, train=False) -> torch.Tensor:

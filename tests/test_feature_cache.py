@@ -16,7 +16,7 @@ from stp_hub import build_encoder
 from stp_hub.adapters import DemoFeatureDataset, FeatureCache, ObservationEncoder, StaleCacheError, find_episodes
 from stp_hub.registry import ArchConfig, DataConfig
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 TINY = ArchConfig(embed_dim=64, depth=2, num_heads=4)
 LENGTHS = (4, 6, 5)
@@ -378,7 +378,6 @@ import sys, time, torch
 from stp_hub import build_encoder
 from stp_hub.adapters import FeatureCache
 from stp_hub.registry import ArchConfig, DataConfig
-torch.set_num_threads(1)
 torch.manual_seed(0)
 enc = build_encoder(ArchConfig(embed_dim=64, depth=2, num_heads=4), data_config=DataConfig(input_size=(32, 32)))
 enc.register_forward_hook(lambda m, i, o: time.sleep(0.3))  # a slow encoder, so the kill lands mid-build

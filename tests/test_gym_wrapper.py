@@ -21,7 +21,7 @@ from stp_hub.adapters import (FeatureCache, ObservationEncoder, STPObservation, 
                               STPVectorObservation)
 from stp_hub.registry import ArchConfig, DataConfig  # noqa: E402
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 _EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "bc_frozen_features.py"
 _spec = importlib.util.spec_from_file_location("bc_frozen_features", _EXAMPLE)

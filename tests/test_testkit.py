@@ -31,7 +31,7 @@ import _published as pub  # noqa: E402
 import _reference as ref  # noqa: E402
 from _hubserver import STP_REPO, FakeHub, HubFile, fake_hub, run_hf_client  # noqa: E402,F401  (fake_hub: fixture)
 
-torch.set_num_threads(1)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 TINY = pub.TINY
 TINY_ENC = dict(num_heads=TINY["num_heads"])
