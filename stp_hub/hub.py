@@ -164,13 +164,20 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
                                         RepositoryNotFoundError, RevisionNotFoundError)
 
     offline = hf_offline(local_files_only)
+    cache_only = bool(local_files_only)
     tried: List[Tuple[str, str]] = []
     for filename in source.filenames:
         try:
             path = hf_hub_download(source.repo_id, filename, revision=source.revision, cache_dir=cache_dir,
-                                   local_files_only=bool(local_files_only), token=token)
-        except LocalEntryNotFoundError as e:
-            tried.append((filename, "not in the local cache" if offline else f"not cached, and {_reason(e)}"))
+                                   local_files_only=cache_only, token=token)
+        except LocalEntryNotFoundError:
+            if offline or cache_only:
+                tried.append((filename, "not in the local cache"))
+            else:
+                tried.append((filename, "not cached, and the hub could not be reached"))
+                # The hub is unreachable: look for the fallbacks in the cache only, instead of
+                # waiting through the client's retries once more per file.
+                cache_only = True
             continue
         except EntryNotFoundError:
             tried.append((filename, "not in the repository"))
@@ -194,11 +201,6 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
         identity = f"etag:{etag}" if etag else f"sha256:{content_sha256(path)}"
         return ResolvedFile(path, identity, source.repo_id, filename, source.revision)
     raise WeightsUnavailableError(unavailable_paragraph(source, tried, offline, cache_dir, what))
-
-
-def _reason(e: BaseException) -> str:
-    text = str(e).strip().splitlines()
-    return "the hub could not be reached" if not text else f"the hub could not be reached ({text[0][:160]})"
 
 
 def unavailable_paragraph(source: HubSource, tried: Sequence[Tuple[str, str]], offline: bool,
@@ -236,11 +238,11 @@ def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Option
         try:
             out[name] = Path(hf_hub_download(repo_id, name, revision=source.revision, cache_dir=cache_dir,
                                              local_files_only=bool(local_files_only), token=token))
-        except LocalEntryNotFoundError as e:
+        except LocalEntryNotFoundError:
             if name in optional:
                 continue
             offline = hf_offline(local_files_only)
-            why = "not in the local cache" if offline else f"not cached, and {_reason(e)}"
+            why = "not in the local cache" if offline else "not cached, and the hub could not be reached"
             raise WeightsUnavailableError(unavailable_paragraph(source, [(name, why)], offline, cache_dir,
                                                                 f"hf-hub:{repo_id}")) from None
         except EntryNotFoundError:
