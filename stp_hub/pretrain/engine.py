@@ -902,7 +902,12 @@ class Trainer:
             import torch.distributed as dist
 
             if dist.is_initialized():
-                dist.destroy_process_group()
+                # Every rank reaches this point before any tears gloo down: a rank that
+                # destroys its group while a peer still talks to it aborts the peer.
+                try:
+                    dist.barrier()
+                finally:
+                    dist.destroy_process_group()
             self.dist.initialized_here = False
 
 
