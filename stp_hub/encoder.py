@@ -8,10 +8,11 @@ The module is frozen by default and stays in eval mode when a parent policy call
 
 from __future__ import annotations
 
+import itertools
 import os
 import sys
 import warnings
-from contextlib import contextmanager
+from contextlib import contextmanager, nullcontext as _nullcontext
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Tuple, Union
@@ -105,6 +106,155 @@ enc = load_stp("path/to/this/folder")  # or "hf-hub:<owner>/<repo>" once uploade
 """
 
 
+def _mkldnn_fused(dtype: torch.dtype) -> bool:
+    """oneDNN's fused linear ops exist here (and, for bf16, the CPU has AVX-512 BF16 / AMX)."""
+    if dtype not in _MKLDNN_OK:
+        try:
+            ok = torch.backends.mkldnn.is_available() and hasattr(torch.ops.mkldnn, "_linear_pointwise")
+            if dtype == torch.bfloat16:
+                ok = ok and torch.ops.mkldnn._is_mkldnn_bf16_supported()
+            _MKLDNN_OK[dtype] = bool(ok) and dtype in (torch.float32, torch.bfloat16)
+        except (AttributeError, RuntimeError):
+            _MKLDNN_OK[dtype] = False
+    return _MKLDNN_OK[dtype]
+
+
+def _mkldnn_bf16() -> bool:
+    return _mkldnn_fused(torch.bfloat16)
+
+
+_MKLDNN_OK: Dict[torch.dtype, bool] = {}
+#: Token rows per fused chunk. oneDNN's bf16 (AMX) matmuls of ViT-B run at ~1.4-1.9 TFLOP/s
+#: on 2 Xeon cores for 1.5k-3k rows but drop to 0.5-1.0 TFLOP/s at 6.3k rows (batch 32, fc1/fc2);
+#: fp32 gains 3-7%. So a large batch goes through the blocks 8 images (1576 rows) at a time.
+FUSED_ROWS = 1600
+_EPOCHS = itertools.count()
+
+
+def _plain_block(blk: nn.Module) -> bool:
+    """A stock timm pre-norm block (no layer scale, q/k norm, gate or approximate GELU), in eval mode."""
+    from timm.layers import Mlp
+    from timm.models.vision_transformer import Attention, Block
+
+    a, m = getattr(blk, "attn", None), getattr(blk, "mlp", None)
+    if type(blk) is not Block or type(a) is not Attention or type(m) is not Mlp or blk.training:
+        return False
+    identities = (blk.ls1, blk.ls2, blk.drop_path1, blk.drop_path2, a.q_norm, a.k_norm,
+                  getattr(a, "norm", nn.Identity()), m.norm)
+    return (all(isinstance(i, nn.Identity) for i in identities) and getattr(a, "gate", None) is None
+            and getattr(a, "fused_attn", True) and isinstance(m.act, nn.GELU) and m.act.approximate == "none"
+            and all(isinstance(n, nn.LayerNorm) for n in (blk.norm1, blk.norm2))
+            and all(isinstance(lin, nn.Linear) and lin.bias is not None for lin in (a.qkv, a.proj, m.fc1, m.fc2)))
+
+
+def _has_hooks(modules: Iterable[nn.Module]) -> bool:
+    from torch.nn.modules import module as _m
+
+    if getattr(_m, "_global_forward_hooks", None) or getattr(_m, "_global_forward_pre_hooks", None):
+        return True
+    return any(mod._forward_hooks or mod._forward_pre_hooks for mod in modules)
+
+
+def _fused_block(blk: nn.Module, x: torch.Tensor, weight: Callable[[nn.Linear, int], torch.Tensor]) -> torch.Tensor:
+    """One timm block as oneDNN ops: bias, GELU and the residual adds ride in the matmuls.
+
+    The same computation as ``Block.forward`` (same modules, weights and SDPA call); only the
+    elementwise work is fused into the GEMM epilogues instead of separate passes over memory.
+    ``weight(linear, rows)`` gives the weight to use (plain, or pre-packed for oneDNN).
+    """
+    mk = torch.ops.mkldnn
+    a, m = blk.attn, blk.mlp
+    b, n, c = x.shape
+    rows = b * n
+    x = x.reshape(rows, c)
+    if x.dtype == torch.float32:  # MKL's sgemm is faster than oneDNN's for the unfused qkv matmul
+        qkv = F.linear(blk.norm1(x), a.qkv.weight, a.qkv.bias)
+    else:
+        qkv = mk._linear_pointwise(blk.norm1(x), weight(a.qkv, rows), a.qkv.bias, "none", [], "")
+    q, k, v = qkv.reshape(b, n, 3, a.num_heads, a.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+    o = F.scaled_dot_product_attention(q, k, v).transpose(1, 2).reshape(rows, -1)
+    x = mk._linear_pointwise.binary(o, x, weight(a.proj, rows), a.proj.bias, "add")
+    h = mk._linear_pointwise(blk.norm2(x), weight(m.fc1, rows), m.fc1.bias, "gelu", [], "none")
+    x = mk._linear_pointwise.binary(h, x, weight(m.fc2, rows), m.fc2.bias, "add")
+    return x.reshape(b, n, c)
+
+
+def _plain_weight(lin: nn.Linear, rows: int) -> torch.Tensor:
+    return lin.weight
+
+
+class _InferenceBlocks(nn.Sequential):
+    """timm's blocks (same children, same state-dict keys) with a fused CPU inference path.
+
+    Eager ViT inference on a CPU spends 10-25% of its time outside the matmuls (bias copies,
+    GELU, residual adds); oneDNN's fused linear ops remove those passes (fp32 and bf16). Used only when
+    nothing needs the unfused graph: no autograd, no tracing/compiling, no hooks on a block,
+    stock timm blocks in eval mode; otherwise this is ``nn.Sequential``.
+    Set ``enc.blocks.fuse = False`` to run timm's unfused blocks (for comparison or debugging).
+    """
+
+    fuse: bool = True
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+        if not self._can_fuse(x):
+            return super().forward(x)
+        step = max(1, FUSED_ROWS // x.shape[1])
+        if x.shape[0] > step:  # samples are independent: run the blocks on row chunks, same results
+            return torch.cat([self._fused(x[i:i + step]) for i in range(0, x.shape[0], step)], 0)
+        return self._fused(x)
+
+    def _fused(self, x: torch.Tensor) -> torch.Tensor:
+        weight = self._packed_weight if x.dtype == torch.bfloat16 else _plain_weight
+        for blk in self:
+            x = _fused_block(blk, x, weight)
+        return x
+
+    def _packed_weight(self, lin: nn.Linear, rows: int) -> torch.Tensor:
+        """bf16 weights re-laid out once for oneDNN's AMX kernels, instead of on every call.
+
+        Worth ~20% at batch 1 (the reorder costs as much as a small matmul); costs one extra copy
+        of the linear weights (~170 MB for ViT-B in bf16). Refreshed when a weight changes.
+        """
+        w = lin.weight
+        key = (w.data_ptr(), w._version, w.dtype, tuple(w.shape))
+        cache = self.__dict__.setdefault("_packed", {})
+        hit = cache.get(id(lin))
+        if hit is None or hit[0] != key:
+            with torch.inference_mode(False), torch.no_grad():
+                hit = cache[id(lin)] = (key, torch.ops.mkldnn._reorder_linear_weight(w.detach(), rows))
+        return hit[1]
+
+    def __getstate__(self) -> Dict[str, Any]:
+        state = dict(self.__dict__)
+        state.pop("_packed", None)  # derived, opaque oneDNN layouts: rebuilt on use
+        state.pop("_plain_cache", None)
+        return state
+
+    def _apply(self, fn, *args, **kwargs):  # .to()/.half(): the packed copies are stale
+        self.__dict__.pop("_packed", None)
+        return super()._apply(fn, *args, **kwargs)
+
+    def _can_fuse(self, x: torch.Tensor) -> bool:
+        if (not self.fuse or x.device.type != "cpu" or x.dim() != 3 or len(self) == 0
+                or not _mkldnn_fused(x.dtype) or _tracing()):
+            return False
+        if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self[0].parameters())):
+            return False
+        return not _has_hooks(()) and all(self._block_ok(blk) for blk in self)
+
+    def _block_ok(self, blk: nn.Module) -> bool:
+        """:func:`_plain_block` and no hooks, with the structure check cached (batch 1 is ~45 ms)."""
+        a, m = blk._modules.get("attn"), blk._modules.get("mlp")
+        sig = (tuple(map(id, blk._modules.values())), blk.training,
+               tuple(map(id, a._modules.values())) if a is not None else (), getattr(a, "fused_attn", None),
+               tuple(map(id, m._modules.values())) if m is not None else ())
+        cache = self.__dict__.setdefault("_plain_cache", {})
+        hit = cache.get(id(blk))
+        if hit is None or hit[0] != sig:
+            hit = cache[id(blk)] = (sig, _plain_block(blk), tuple(blk.modules()))
+        return hit[1] and not _has_hooks(hit[2])
+
+
 class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", license="apache-2.0",
                  pipeline_tag="image-feature-extraction", tags=["robotics", "vit", "stp"],
                  model_card_template=_FALLBACK_CARD):
@@ -129,6 +279,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
             norm_layer=partial(nn.LayerNorm, eps=arch.norm_eps), dynamic_img_size=True,
             weight_init="" if random_init else "skip",
         )
+        self.blocks = _InferenceBlocks(*self.blocks)  # same modules and keys; fused CPU inference
         self.arch = arch
         self.data_config = data_config or DataConfig(input_size=(arch.img_size, arch.img_size))
         self.model_name = name
@@ -143,7 +294,8 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         self._fold_cache: Optional[Tuple[Tuple[Any, ...], torch.Tensor, torch.Tensor]] = None
         #: ``compile_for_inference`` settings and the compiled callables (None: eager).
         self._compile_opts: Optional[Dict[str, Any]] = None
-        self._compiled: Optional[Dict[str, Callable[[torch.Tensor], torch.Tensor]]] = None
+        self._compiled: Optional[Dict[str, Any]] = None
+        self._weights_epoch = next(_EPOCHS)  # see _traced_features
         self._frozen = False
         self.freeze()
 
@@ -308,7 +460,9 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         if device is not None and not _same_device(torch.device(device), self.device):
             raise ValueError(f"the encoder lives on {self.device}; move it with enc.to({str(device)!r}) "
                              "before extract(device=...)")
-        pre = Preprocessor(self.data_config)
+        pre = getattr(self, "_preprocessor", None)
+        if pre is None or pre.cfg != self.data_config:  # one per data config, not one per call
+            pre = self._preprocessor = Preprocessor(self.data_config)
         with thread_limit(num_threads):
             parsed = pre.as_images(images)
             batches: Iterable[torch.Tensor] = pre.resize_batches(parsed, batch_size)
@@ -398,7 +552,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         warns once and runs eager. Returns ``self``.
         """
         self._compile_opts = {"backend": backend, "freezing": bool(freezing), "dynamic": dynamic}
-        self._compiled = None
+        self._drop_compiled()  # a fresh call also picks up weights changed in place
         self._compile_now()
         return self
 
@@ -411,14 +565,33 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         opts = self._compile_opts
         if opts is None:
             return
-        options = {"freezing": True} if opts["freezing"] and opts["backend"] == "inductor" else None
         try:
-            kw = {"backend": opts["backend"], "dynamic": opts["dynamic"], "options": options}
             self._compiled = {"owner": id(self),  # a deepcopy must not call into the original module
-                              "tokens": torch.compile(self.forward_features, **kw),
-                              "uint8": torch.compile(self._forward_features_uint8, **kw)}
+                              "fn": torch.compile(self._traced_features, backend=opts["backend"],
+                                                  dynamic=opts["dynamic"])}
         except Exception as e:  # noqa: BLE001 - any failure means: run eager
             self._compile_failed(e)
+
+    def _traced_features(self, kind: str, x: torch.Tensor, *extra: Any) -> torch.Tensor:
+        """What ``torch.compile`` traces. It branches on ``_weights_epoch`` so dynamo guards on it:
+        frozen weights are constants of the compiled code, and the same tensors refilled in place
+        (``load_state_dict``) would otherwise pass every guard and run with the old values."""
+        if self._weights_epoch < 0:
+            raise AssertionError("unreachable")
+        return self.forward_features(x) if kind == "tokens" else self._forward_features_uint8(x, *extra)
+
+    def _compile_config(self) -> Any:
+        """inductor's ``freezing`` for this call only (compilation happens inside the first call).
+
+        ``torch.compile(options={"freezing": True})`` is not honoured by the freezing pass, and
+        setting the global flag would change the user's other compiled models.
+        """
+        opts = self._compile_opts or {}
+        if opts.get("freezing") and opts.get("backend") == "inductor":
+            from torch._inductor import config as inductor_config
+
+            return inductor_config.patch(freezing=True)
+        return _nullcontext()
 
     def _compile_failed(self, error: BaseException) -> None:
         first = " ".join(str(error).split())[:300] or type(error).__name__
@@ -429,7 +602,9 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         self._compiled = None
 
     def _drop_compiled(self, reason: Optional[str] = None) -> None:
-        self._compiled = None  # the settings stay: recompiled on the next call
+        """Weights, dtype or device changed: the next call recompiles (the settings stay)."""
+        self._compiled = None
+        self._weights_epoch = next(_EPOCHS)
 
     def _run_features(self, kind: str, x: torch.Tensor, *extra: Any) -> torch.Tensor:
         """Eager ``forward_features`` / uint8 path, or its compiled version after ``compile_for_inference``."""
@@ -441,7 +616,8 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
             if self._compiled is None:
                 return eager(x, *extra)
         try:
-            return self._compiled[kind](x, *extra)
+            with self._compile_config():
+                return self._compiled["fn"](kind, x, *extra)
         except Exception as e:  # noqa: BLE001
             out = eager(x, *extra)  # a genuinely bad input raises here, exactly as without compile
             self._compile_failed(e)

@@ -33,7 +33,7 @@ def load_stp(name_or_path: PathLike = "vit-b16", *, pretrained: bool = True,
              revision: Optional[str] = None, cache_dir: Optional[PathLike] = None,
              local_files_only: Optional[bool] = None, repo_id: Optional[str] = None,
              arch: Optional[ArchConfig] = None, stp_cache_dir: Optional[PathLike] = None,
-             token: Union[str, bool, None] = None) -> STPEncoder:
+             token: Union[str, bool, None] = None, compile: bool = False) -> STPEncoder:
     """A frozen, eval-mode STP encoder whose ``forward`` returns [CLS] features.
 
     Args:
@@ -48,7 +48,13 @@ def load_stp(name_or_path: PathLike = "vit-b16", *, pretrained: bool = True,
         cache_dir, local_files_only, token: passed to ``huggingface_hub.hf_hub_download``.
         arch: the architecture of a bare state dict whose head count cannot be inferred.
         stp_cache_dir: stp_hub's cache of converted safetensors (default ``STP_HUB_CACHE``).
+        compile: run ``forward``/``extract`` through ``torch.compile`` (see
+            :meth:`STPEncoder.compile_for_inference`; falls back to eager with a warning).
     """
+    if compile:
+        return load_stp(name_or_path, pretrained=pretrained, device=device, dtype=dtype, revision=revision,
+                        cache_dir=cache_dir, local_files_only=local_files_only, repo_id=repo_id, arch=arch,
+                        stp_cache_dir=stp_cache_dir, token=token).compile_for_inference()
     spec = os.fspath(name_or_path)
     if spec.startswith(HF_HUB_PREFIX):
         repo, _, rev = spec[len(HF_HUB_PREFIX):].partition("@")
