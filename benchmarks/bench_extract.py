@@ -195,11 +195,12 @@ def bench_reference(sd: Dict[str, torch.Tensor], x: torch.Tensor, roof: Roofline
 def preprocess_seconds(enc: Any, images: torch.Tensor, batch: int) -> float:
     """What extract does before the first layer: parse, resize, cast (normalisation is folded)."""
     pre = Preprocessor(enc.data_config)
-    t = time.perf_counter()
-    parsed = pre.as_images(images)
-    for x in pre.resize_batches(parsed, batch):
-        x.to(enc.device, enc.dtype)
-    return time.perf_counter() - t
+
+    def run() -> None:
+        for x in pre.resize_batches(pre.as_images(images), batch):
+            x.to(enc.device, enc.dtype)
+
+    return timed(run, enc.device)
 
 
 def bench_preprocess(enc: Any, images: torch.Tensor, batch: int, repeats: int,

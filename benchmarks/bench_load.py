@@ -147,7 +147,11 @@ def import_profile(env: Dict[str, str], top: int = 12) -> List[Dict[str, Any]]:
             continue
         rows.append({"module": name.strip(), "cumulative_ms": int(cum_us) / 1e3, "self_ms": int(self_us) / 1e3})
     rows.sort(key=lambda r: r["cumulative_ms"], reverse=True)
-    return rows[:top]
+    # the chain that dominates, named explicitly (torchvision.ops imports torch._dynamo)
+    key = {"torch._dynamo", "torchvision.ops", "torchvision", "timm", "timm.layers", "huggingface_hub",
+           "safetensors", "stp_hub.loader", "stp_hub.encoder", "sympy"}
+    picked = rows[:top] + [r for r in rows[top:] if r["module"] in key]
+    return picked
 
 
 def cprofile_warm(env: Dict[str, str], top: int = 20) -> str:

@@ -385,7 +385,9 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         new = self._buffers.get("pos_embed")
         if (table is not None and new is not None and table.dtype == torch.float32
                 and new.dtype != torch.float32 and new.is_floating_point()):
-            self._buffers["pos_embed"] = table.to(new.device)
+            # a copy: the loaded table may be a view of the memory-mapped file, and keeping it
+            # would keep the whole float32 file resident after a bf16/fp16 cast
+            self._buffers["pos_embed"] = table.to(new.device, copy=True)
         return out
 
     # ------------------------------------------------------------------ input checks
