@@ -10,10 +10,11 @@ imported on first use of the names below.
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import sys
 from typing import Any
+
+from ._lazy import lazy_attributes
 
 from .errors import (CheckpointError, DownloadVerificationError, NoPretrainedWeightsError, STPHubError,
                      UnknownModelError, WeightsUnavailableError)
@@ -39,16 +40,7 @@ __all__ = [
 ]
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'stp_hub' has no attribute {name!r}")
-
-
-def __dir__() -> list:
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_attributes('stp_hub', _LAZY, globals())
 
 
 # ---------------------------------------------------------------------------- timm registration

@@ -6,8 +6,9 @@ dependencies (gymnasium, ...) are only needed by the adapters that use them.
 
 from __future__ import annotations
 
-import importlib
-from typing import Any, Dict
+from typing import Dict
+
+from .._lazy import lazy_attributes
 
 #: name -> module that defines it. Add new adapters here (one line each).
 _LAZY: Dict[str, str] = {
@@ -36,14 +37,4 @@ _LAZY: Dict[str, str] = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str) -> Any:
-    module = _LAZY.get(name)
-    if module is None:
-        raise AttributeError(f"module 'stp_hub.adapters' has no attribute {name!r}")
-    value = getattr(importlib.import_module(module), name)
-    globals()[name] = value
-    return value
-
-
-def __dir__() -> list:
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_attributes('stp_hub.adapters', _LAZY, globals())

@@ -140,6 +140,14 @@ class _HistoryMixin:
     obs_encoder: ObservationEncoder
     _layout: _Layout
 
+    @property
+    def output_dim(self) -> int:
+        return self.obs_encoder.output_dim
+
+    @property
+    def frames(self) -> int:
+        return self.obs_encoder.frames
+
     def _encode(self, obs: Any, batched: bool, rows: Optional[np.ndarray] = None
                 ) -> Tuple[torch.Tensor, Optional[np.ndarray]]:
         """Features ``(N, V, D)`` of the (selected ``rows`` of the) observation, in one encoder call."""
@@ -183,14 +191,6 @@ class STPObservation(_HistoryMixin, gymnasium.ObservationWrapper):
         self.observation_space = _feature_box(self.obs_encoder.output_dim)
         self._history: Optional[torch.Tensor] = None  # (1, V, T, D)
 
-    @property
-    def output_dim(self) -> int:
-        return self.obs_encoder.output_dim
-
-    @property
-    def frames(self) -> int:
-        return self.obs_encoder.frames
-
     def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None):
         self._history = None  # a new episode starts a new history
         return super().reset(seed=seed, options=options)
@@ -225,14 +225,6 @@ class STPVectorObservation(_HistoryMixin, VectorObservationWrapper):
         self._next_step_autoreset = mode == gymnasium.vector.AutoresetMode.NEXT_STEP
         self._history: Optional[torch.Tensor] = None  # (N, V, T, D)
         self._done = np.zeros(self.num_envs, dtype=bool)
-
-    @property
-    def output_dim(self) -> int:
-        return self.obs_encoder.output_dim
-
-    @property
-    def frames(self) -> int:
-        return self.obs_encoder.frames
 
     def reset(self, *, seed: Any = None, options: Optional[Dict[str, Any]] = None):
         # read the mask first: SyncVectorEnv pops it from ``options``

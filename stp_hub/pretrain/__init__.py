@@ -6,8 +6,8 @@ Needs the ``pretrain`` extra (PyAV for videos). Names are imported on first use,
 
 from __future__ import annotations
 
-import importlib
-from typing import Any
+
+from .._lazy import lazy_attributes
 
 _LAZY = {
     "FrameSampling": "stp_hub.pretrain.data",
@@ -54,13 +54,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-def __getattr__(name: str) -> Any:
-    if name in _LAZY:
-        value = getattr(importlib.import_module(_LAZY[name]), name)
-        globals()[name] = value
-        return value
-    raise AttributeError(f"module 'stp_hub.pretrain' has no attribute {name!r}")
-
-
-def __dir__() -> list:
-    return sorted(set(globals()) | set(_LAZY))
+__getattr__, __dir__ = lazy_attributes('stp_hub.pretrain', _LAZY, globals())
