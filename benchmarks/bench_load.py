@@ -7,10 +7,10 @@ LFS ETag, ``refs/main``) and loaded with ``HF_HUB_OFFLINE=1``, plus as plain loc
 * **cold**: the first load converts the ``.pth`` to safetensors in stp_hub's cache;
 * **warm** (the measured goal): HF cache hit (offline) -> converted-safetensors cache hit ->
   meta-device build + assign -> first forward of one 224x224 image. ``import torch`` is
-  excluded (timed separately); everything after it - importing stp_hub/timm, ``load_stp``,
+  excluded (timed separately); everything after it - importing stp_hub's loader, ``load_stp``,
   the first feature - is included;
 * **memory**: the resident-set peak during load + first forward, above the resident set
-  just before ``load_stp`` (torch, timm and stp_hub already imported), vs the encoder's weights;
+  just before ``load_stp`` (torch and stp_hub already imported), vs the encoder's weights;
 * **training checkpoint**: loading the 1.75 GB training checkpoint (model + AdamW state +
   Namespace args) from a local path: its extra resident memory.
 
@@ -70,7 +70,7 @@ CHILD = textwrap.dedent("""
         import stp_hub.loader
     m0 = mem(); reset_peak()
     t2 = time.perf_counter()
-    import stp_hub, stp_hub.loader  # load_stp imports the loader (and timm) lazily: time it here
+    import stp_hub, stp_hub.loader  # load_stp imports the loader lazily: time it here
     t3 = time.perf_counter()
     enc = stp_hub.load_stp(args['source'], **args.get('kwargs', {}))
     t4 = time.perf_counter()
@@ -147,7 +147,7 @@ def import_profile(env: Dict[str, str], top: int = 12) -> List[Dict[str, Any]]:
             continue
         rows.append({"module": name.strip(), "cumulative_ms": int(cum_us) / 1e3, "self_ms": int(self_us) / 1e3})
     rows.sort(key=lambda r: r["cumulative_ms"], reverse=True)
-    # the chain that dominates, named explicitly (torchvision.ops imports torch._dynamo)
+    # named explicitly: the chain that used to dominate (timm -> torchvision.ops -> torch._dynamo)
     key = {"torch._dynamo", "torchvision.ops", "torchvision", "timm", "timm.layers", "huggingface_hub",
            "safetensors", "stp_hub.loader", "stp_hub.encoder", "sympy"}
     picked = rows[:top] + [r for r in rows[top:] if r["module"] in key]
@@ -269,7 +269,7 @@ def report(out: Dict[str, Any]) -> str:
              f"encoder weights: {out['encoder_weights_mb']:.0f} MB (float32)"
              + (f"; training checkpoint: {out['training_checkpoint_mb']:.0f} MB" if "training_checkpoint_mb" in out else ""),
              "(MB = 10^6 bytes)", "",
-             "| path | import torch (excl.) | import stp_hub+timm | load_stp | first forward | warm total | peak RSS above start |",
+             "| path | import torch (excl.) | import stp_hub | load_stp | first forward | warm total | peak RSS above start |",
              "|---|---|---|---|---|---|---|"]
     for label in ("cold", "warm_hf_cache", "warm_hf_cache_bf16", "warm_local_file", "memory_hf_cache",
                   "training_first", "training_warm"):

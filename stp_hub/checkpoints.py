@@ -13,6 +13,7 @@ import json
 import os
 import pickle
 import re
+import struct
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -117,37 +118,76 @@ def _is_safetensors(path: Path) -> bool:
     return 0 < n < (100 << 20) and head[8:9] == b"{"
 
 
-def _load_safetensors(path: Path) -> Tuple[Dict[str, torch.Tensor], Dict[str, str]]:
+#: What a cast load (``read_checkpoint(..., dtype=)``) keeps in float32: the fixed sin-cos tables,
+#: which are checked against the formula and which the encoder keeps exact whatever its dtype.
+FIXED_FP32_TENSORS = frozenset({"pos_embed", "decoder_pos_embed"})
+_ST_DTYPES = {"F64": torch.float64, "F32": torch.float32, "BF16": torch.bfloat16, "F16": torch.float16,
+              "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
+              "BOOL": torch.bool}
+
+
+def _load_safetensors(path: Path, dtype: Optional[torch.dtype] = None) -> Tuple[Dict[str, torch.Tensor], Dict[str, str]]:
     from safetensors import SafetensorError, safe_open
     from safetensors.torch import load_file
 
     try:
-        with safe_open(str(path), framework="pt") as f:
+        with safe_open(str(path), framework="pt") as f:  # validates the header
             meta = dict(f.metadata() or {})
-        return load_file(str(path)), meta
-    except (SafetensorError, OSError, ValueError, RuntimeError) as e:
+        if dtype is None or dtype == torch.float32:
+            return load_file(str(path)), meta
+        return _read_safetensors_cast(path, dtype), meta
+    except (SafetensorError, OSError, ValueError, RuntimeError, KeyError, struct.error) as e:
         raise CheckpointError(
             f"{path} is not a readable safetensors file ({_first_line(e)}). It may be truncated or "
             "corrupt: delete it and convert or download it again."
         ) from None
 
 
-def read_checkpoint(path: PathLike) -> Checkpoint:
+def _read_safetensors_cast(path: Path, dtype: torch.dtype) -> Dict[str, torch.Tensor]:
+    """Read tensor by tensor (``readinto``, not mmap) and cast each one as it arrives.
+
+    A memory-mapped float32 file stays resident while its bf16 copy is made: 1.5x the float32
+    weights at the peak. Read one tensor at a time, the peak is the cast weights plus one float32
+    tensor, and nothing of the file stays mapped. Floating tensors except
+    :data:`FIXED_FP32_TENSORS` are cast; the header was validated by ``safe_open``.
+    """
+    out: Dict[str, torch.Tensor] = {}
+    with open(path, "rb", buffering=0) as f:
+        (n,) = struct.unpack("<Q", f.read(8))
+        header = json.loads(f.read(n))
+        header.pop("__metadata__", None)
+        base = 8 + n
+        for name, info in sorted(header.items(), key=lambda kv: kv[1]["data_offsets"][0]):
+            start, end = info["data_offsets"]
+            raw = torch.empty(end - start, dtype=torch.uint8)
+            f.seek(base + start)
+            if end > start and f.readinto(raw.numpy()) != end - start:
+                raise ValueError(f"tensor {name!r} runs past the end of the file")
+            t = raw.view(_ST_DTYPES[info["dtype"]]).reshape(info["shape"])
+            if t.is_floating_point() and name.rsplit(".", 1)[-1] not in FIXED_FP32_TENSORS:
+                t = t.to(dtype)  # a new tensor: the float32 bytes are freed right away
+            out[name] = t
+    return out
+
+
+def read_checkpoint(path: PathLike, *, dtype: Optional[torch.dtype] = None) -> Checkpoint:
     """Read any published container (or stp_hub's format) into the published key layout.
 
     Handles the original training checkpoint (``model``/``optimizer``/``scaler``/``epoch``/
     Namespace ``args``), ``stp_vitb.pth``, ``stp_vitb_encoder.pth``, a bare state dict,
     a ``.safetensors`` file and a directory holding ``config.json`` + ``model.safetensors``.
+    ``dtype`` (safetensors and stp_hub's format only; ``.pth`` files are memory-mapped and
+    cast later) casts the weights while reading, so a bf16 load never holds the float32 file.
     """
     path = Path(path)
     if path.is_dir():
-        return _read_stp_hub_dir(path)
+        return _read_stp_hub_dir(path, dtype)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}: the path does not exist")
     if path.stat().st_size == 0:
         raise CheckpointError(f"{path} is empty (0 bytes): delete it and download or convert it again")
     if path.suffix.lower() == ".safetensors" or _is_safetensors(path):  # torch.load also keys on the suffix
-        sd, meta = _load_safetensors(path)
+        sd, meta = _load_safetensors(path, dtype)
         arch = _meta_config(meta, "arch", ArchConfig, path)
         data = _meta_config(meta, "data_config", DataConfig, path)
         return Checkpoint(strip_wrapper_prefixes(sd), "safetensors", path, meta, arch, data)
@@ -205,7 +245,7 @@ def _from_container(obj: Any, path: Path) -> Checkpoint:
     return Checkpoint(dict(sd), container, path, meta, arch)
 
 
-def _read_stp_hub_dir(path: Path) -> Checkpoint:
+def _read_stp_hub_dir(path: Path, dtype: Optional[torch.dtype] = None) -> Checkpoint:
     weights, config = path / WEIGHTS_NAME, path / CONFIG_NAME
     if not weights.is_file():
         raise CheckpointError(f"{path} is a directory without {WEIGHTS_NAME}: expected stp_hub's format "
@@ -216,7 +256,7 @@ def _read_stp_hub_dir(path: Path) -> Checkpoint:
             cfg = json.loads(config.read_text())
         except (OSError, json.JSONDecodeError) as e:
             raise CheckpointError(f"{config} is not valid JSON ({e}): fix or delete it") from None
-    sd, meta = _load_safetensors(weights)
+    sd, meta = _load_safetensors(weights, dtype)
     stp = cfg.get("stp_hub", {})
     arch = ArchConfig.from_dict(stp["arch"]) if "arch" in stp else None
     if arch is None:

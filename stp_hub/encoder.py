@@ -1,5 +1,6 @@
-"""The frozen STP encoder: timm's ``VisionTransformer`` with STP's fixed sin-cos table.
+"""The frozen STP encoder: a timm-layout ``VisionTransformer`` with STP's fixed sin-cos table.
 
+The ViT is :mod:`stp_hub.vit` (timm's module tree and keys, without timm's 1.5 s import).
 STP never learns its position table, so instead of timm's bicubic resampling of a learned
 ``pos_embed`` the exact table is regenerated for any grid (224 -> 14x14, 240x320 -> 15x20).
 The module is frozen by default and stays in eval mode when a parent policy calls
@@ -20,11 +21,11 @@ from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optio
 import torch
 import torch.nn.functional as F
 from huggingface_hub import ModelHubMixin
-from timm.models.vision_transformer import VisionTransformer
 from torch import nn
 
 from .layout import encoder_layout, sincos_pos_table
 from .registry import ArchConfig, DataConfig
+from .vit import Attention, Block, Mlp, VisionTransformer
 
 DTypeLike = Union[str, torch.dtype, None]
 
@@ -132,10 +133,7 @@ _EPOCHS = itertools.count()
 
 
 def _plain_block(blk: nn.Module) -> bool:
-    """A stock timm pre-norm block (no layer scale, q/k norm, gate or approximate GELU), in eval mode."""
-    from timm.layers import Mlp
-    from timm.models.vision_transformer import Attention, Block
-
+    """A stock pre-norm block (no layer scale, q/k norm, gate or approximate GELU), in eval mode."""
     a, m = getattr(blk, "attn", None), getattr(blk, "mlp", None)
     if type(blk) is not Block or type(a) is not Attention or type(m) is not Mlp or blk.training:
         return False
@@ -156,7 +154,7 @@ def _has_hooks(modules: Iterable[nn.Module]) -> bool:
 
 
 def _fused_block(blk: nn.Module, x: torch.Tensor, weight: Callable[[nn.Linear, int], torch.Tensor]) -> torch.Tensor:
-    """One timm block as oneDNN ops: bias, GELU and the residual adds ride in the matmuls.
+    """One block as oneDNN ops: bias, GELU and the residual adds ride in the matmuls.
 
     The same computation as ``Block.forward`` (same modules, weights and SDPA call); only the
     elementwise work is fused into the GEMM epilogues instead of separate passes over memory.
@@ -184,13 +182,13 @@ def _plain_weight(lin: nn.Linear, rows: int) -> torch.Tensor:
 
 
 class _InferenceBlocks(nn.Sequential):
-    """timm's blocks (same children, same state-dict keys) with a fused CPU inference path.
+    """The blocks (same children, same state-dict keys) with a fused CPU inference path.
 
     Eager ViT inference on a CPU spends 10-25% of its time outside the matmuls (bias copies,
     GELU, residual adds); oneDNN's fused linear ops remove those passes (fp32 and bf16). Used only when
     nothing needs the unfused graph: no autograd, no tracing/compiling, no hooks on a block,
-    stock timm blocks in eval mode; otherwise this is ``nn.Sequential``.
-    Set ``enc.blocks.fuse = False`` to run timm's unfused blocks (for comparison or debugging).
+    stock blocks in eval mode; otherwise this is ``nn.Sequential``.
+    Set ``enc.blocks.fuse = False`` to run the unfused blocks (for comparison or debugging).
     """
 
     fuse: bool = True
@@ -270,13 +268,12 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
 
     def __init__(self, arch: ArchConfig = ArchConfig(), data_config: Optional[DataConfig] = None,
                  name: Optional[str] = None, *, random_init: bool = True) -> None:
-        # random_init=False skips timm's weight initialisation: the loader builds on the meta
+        # random_init=False skips the weight initialisation: the loader builds on the meta
         # device and assigns the loaded tensors, so initialising them first is wasted time.
         super().__init__(
             img_size=arch.img_size, patch_size=arch.patch_size, embed_dim=arch.embed_dim,
             depth=arch.depth, num_heads=arch.num_heads, mlp_ratio=arch.mlp_ratio,
-            qkv_bias=arch.qkv_bias, num_classes=0, global_pool="token", class_token=True,
-            norm_layer=partial(nn.LayerNorm, eps=arch.norm_eps), dynamic_img_size=True,
+            qkv_bias=arch.qkv_bias, num_classes=0, norm_layer=partial(nn.LayerNorm, eps=arch.norm_eps),
             weight_init="" if random_init else "skip",
         )
         self.blocks = _InferenceBlocks(*self.blocks)  # same modules and keys; fused CPU inference
@@ -360,7 +357,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         return table
 
     def _pos_embed(self, x: torch.Tensor) -> torch.Tensor:
-        # timm's dynamic_img_size path hands us NHWC patches; add the exact table for this grid.
+        # the dynamic-size patch embed hands us NHWC patches; add the exact table for this grid.
         b, gh, gw, c = x.shape
         x = x.reshape(b, gh * gw, c)
         table = self._pos_table(gh, gw, x.dtype, x.device)
@@ -528,7 +525,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
     def _forward_features_uint8(self, x: torch.Tensor, folded: Tuple[torch.Tensor, torch.Tensor]) -> torch.Tensor:
         """``forward_features`` of raw 0-255 pixels ``(N, 3, H, W)`` with the normalisation folded in.
 
-        The same modules as timm's ``forward_features``; only the patch-embed conv uses the
+        The same modules as ``forward_features``; only the patch-embed conv uses the
         folded weights, and uint8 -> bf16/fp16/fp32 is exact, so no normalised image is made.
         """
         w, b = folded

@@ -1,6 +1,6 @@
 """ONNX export of the [CLS] feature: ``(N, 3, H, W)`` normalised float32 -> ``(N, D)`` float32.
 
-The graph is the encoder's own ``forward_features`` (timm's ViT with STP's fixed sin-cos
+The graph is the encoder's own ``forward_features`` (the timm-layout ViT with STP's fixed sin-cos
 table), traced by ``torch.onnx.export`` (the ``torch.export``-based exporter), in float32:
 ONNX runtimes' CPU kernels are float32, and a bf16/fp16 encoder is exported from a float32
 copy. Inputs are normalised images, as :class:`stp_hub.Preprocessor` makes them.

@@ -87,12 +87,12 @@ def set_drop_path(enc: nn.Module, rate: float) -> nn.Module:
     The same rule timm and MAE use (0.1 for ViT-B fine-tuning). It acts only in train mode,
     so a frozen encoder (always in eval mode) is unaffected.
     """
-    from timm.layers import DropPath
+    from .vit import DropPath, drop_path_rates
 
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"drop path rate must be in [0, 1), got {rate}")
     blocks = list(enc.blocks)
-    rates = torch.linspace(0, rate, len(blocks)).tolist() if len(blocks) > 1 else [rate]
+    rates = drop_path_rates(rate, len(blocks))
     for blk, r in zip(blocks, rates):
         for name in ("drop_path1", "drop_path2"):
             # new modules start in train mode: give them the block's mode (eval when frozen)

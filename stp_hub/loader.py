@@ -16,7 +16,7 @@ import torch
 from . import hub
 from .checkpoints import (Checkpoint, encoder_state_dict, read_checkpoint, safetensors_metadata,
                           save_safetensors_atomic, stp_hub_config, write_stp_hub_dir)
-from .encoder import DTypeLike, STPEncoder, build_encoder
+from .encoder import DTypeLike, STPEncoder, build_encoder, resolve_dtype
 from .errors import CheckpointError, UnknownModelError
 from .registry import (ArchConfig, DataConfig, ModelVariant, get_variant, is_registered, resolve_source,
                        suggest_names, variant_for_arch)
@@ -56,12 +56,13 @@ def load_stp(name_or_path: PathLike = "vit-b16", *, pretrained: bool = True,
                         cache_dir=cache_dir, local_files_only=local_files_only, repo_id=repo_id, arch=arch,
                         stp_cache_dir=stp_cache_dir, token=token).compile_for_inference()
     spec = os.fspath(name_or_path)
+    cast = resolve_dtype(dtype)  # safetensors are cast while read: a bf16 load never holds the fp32 file
     if spec.startswith(HF_HUB_PREFIX):
         repo, _, rev = spec[len(HF_HUB_PREFIX):].partition("@")
         files = hub.fetch_repo_files(repo, ["model.safetensors"], optional=["config.json"],
                                      revision=rev or revision, cache_dir=cache_dir,
                                      local_files_only=local_files_only, token=token)
-        ckpt = _read_hub_repo(files)
+        ckpt = _read_hub_repo(files, cast)
         return _build(ckpt, arch, None, device, dtype, {"source": spec, "identity": _etag_identity(files)})
 
     if is_registered(spec):
@@ -72,7 +73,7 @@ def load_stp(name_or_path: PathLike = "vit-b16", *, pretrained: bool = True,
         source = resolve_source(variant, repo_id=repo_id, revision=revision)
         rf = hub.fetch_published(source, cache_dir=cache_dir, local_files_only=local_files_only, token=token,
                                  what=f"the pretrained weights of {variant.name!r}")
-        sd, info = load_encoder_file(rf, arch or variant.arch, stp_cache_dir)
+        sd, info = load_encoder_file(rf, arch or variant.arch, stp_cache_dir, dtype=cast)
         return _finish(sd, info.pop("_arch"), variant.data, variant.name, device, dtype, info)
 
     path = Path(spec).expanduser()
@@ -81,9 +82,9 @@ def load_stp(name_or_path: PathLike = "vit-b16", *, pretrained: bool = True,
             raise ValueError("pretrained=False only applies to model names; a path always loads its weights")
         rf = hub.ResolvedFile(path, "")
         if path.is_dir() or _is_safetensors_path(path):
-            ckpt = read_checkpoint(path)
+            ckpt = read_checkpoint(path, dtype=cast)
             return _build(ckpt, arch, None, device, dtype, {"source": str(path)})
-        sd, info = load_encoder_file(rf, arch, stp_cache_dir)
+        sd, info = load_encoder_file(rf, arch, stp_cache_dir, dtype=cast)
         return _finish(sd, info.pop("_arch"), None, None, device, dtype, info)
 
     if any(h in spec for h in _PATH_HINTS):
@@ -104,18 +105,19 @@ def _etag_identity(files: Dict[str, Path]) -> str:
     return f"etag:{etag}" if etag else ""
 
 
-def _read_hub_repo(files: Dict[str, Path]) -> Checkpoint:
+def _read_hub_repo(files: Dict[str, Path], dtype: Optional[torch.dtype] = None) -> Checkpoint:
     # The snapshot folder holds config.json next to model.safetensors: read it as a directory.
-    return read_checkpoint(files["model.safetensors"].parent)
+    return read_checkpoint(files["model.safetensors"].parent, dtype=dtype)
 
 
-def load_encoder_file(rf: hub.ResolvedFile, arch: Optional[ArchConfig],
-                      stp_cache_dir: Optional[PathLike] = None) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+def load_encoder_file(rf: hub.ResolvedFile, arch: Optional[ArchConfig], stp_cache_dir: Optional[PathLike] = None,
+                      *, dtype: Optional[torch.dtype] = None) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
     """Checked encoder tensors of a ``.pth``-family file, through the converted cache.
 
     The first read converts the encoder to safetensors in stp_hub's cache; later reads are
-    memory-mapped from there. A file that fails to read is evicted from the hub cache if it
-    came from there, so a bad download never poisons later calls.
+    memory-mapped from there (or, with a ``dtype``, read and cast tensor by tensor). A file
+    that fails to read is evicted from the hub cache if it came from there, so a bad download
+    never poisons later calls.
     """
     identity = rf.identity or hub.local_identity(rf.path, stp_cache_dir)
     cache = hub.ConvertedCache(stp_cache_dir)
@@ -123,7 +125,7 @@ def load_encoder_file(rf: hub.ResolvedFile, arch: Optional[ArchConfig],
     cached = cache.lookup(identity)
     if cached is not None:
         try:
-            ckpt = read_checkpoint(cached)
+            ckpt = read_checkpoint(cached, dtype=dtype)
             sd, found_arch = encoder_state_dict(ckpt, arch or ckpt.arch)
             info.update(converted=str(cached), container=ckpt.metadata.get("source_container", "?"),
                         _arch=found_arch)

@@ -14,8 +14,8 @@ DINOv2 checkpoint filter (which fires on ``mask_token``) never sees the publishe
 
 Decisions:
 
-* The model is always an :class:`~stp_hub.encoder.STPEncoder` (timm's ``VisionTransformer``
-  with STP's exact sin-cos table regenerated for any input size), never timm's plain
+* The model is always an :class:`~stp_hub.encoder.STPEncoder` (a ViT with timm's module
+  tree and keys and STP's exact sin-cos table regenerated for any input size), never timm's plain
   ``VisionTransformer``, whose learned ``pos_embed`` would be bicubically resampled.
 * ``num_classes=0`` (the pretrained cfg's default) gives the frozen, eval-mode feature
   extractor that ``load_stp`` gives. ``num_classes=n > 0`` adds timm's ``nn.Linear`` head

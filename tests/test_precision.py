@@ -86,3 +86,40 @@ def test_bf16_forward_on_normalised_input_close_to_fp32(vitb_encoder_sd, inputs,
     cos = F.cosine_similarity(got, fp32_features, dim=1)
     rel = (got - fp32_features).norm(dim=1) / fp32_features.norm(dim=1)
     assert cos.min().item() >= COSINE_MIN and rel.max().item() <= REL_NORM_MAX["bf16"], (cos, rel)
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_cast_read_of_safetensors_equals_mmap_then_cast(tmp_path, dtype):
+    """``read_checkpoint(dtype=)`` reads and casts tensor by tensor: the same bits as load + ``.to``,
+    the fixed table kept float32; a truncated file is a CheckpointError, not a short tensor."""
+    from safetensors.torch import load_file, save_file
+
+    from stp_hub.checkpoints import read_checkpoint
+    from stp_hub.errors import CheckpointError
+
+    g = torch.Generator().manual_seed(0)
+    sd = {"pos_embed": torch.randn(1, 5, 8, generator=g), "blocks.0.attn.qkv.weight": torch.randn(24, 8, generator=g),
+          "norm.bias": torch.randn(8, generator=g), "steps": torch.arange(3), "empty": torch.zeros(0)}
+    path = tmp_path / "w.safetensors"
+    save_file(sd, str(path))
+    got = read_checkpoint(path, dtype=dtype).state_dict
+    want = load_file(str(path))
+    assert set(got) == set(want)
+    for k, v in want.items():
+        expect = v.to(dtype) if v.is_floating_point() and k != "pos_embed" else v
+        assert got[k].dtype == expect.dtype and torch.equal(got[k], expect), k
+    path.write_bytes(path.read_bytes()[:-40])
+    with pytest.raises(CheckpointError, match="truncated or corrupt"):
+        read_checkpoint(path, dtype=dtype)
+
+
+def test_bf16_load_stp_from_safetensors_equals_cast_after_load(tmp_path, vitb_encoder_sd):
+    from stp_hub.loader import load_stp, save_pretrained
+
+    v = get_variant("vit-b16")
+    save_pretrained(build_encoder(v.arch, dict(vitb_encoder_sd), data_config=v.data), tmp_path / "m", card=False)
+    direct = load_stp(tmp_path / "m", dtype="bf16")
+    later = load_stp(tmp_path / "m").to(torch.bfloat16)
+    a, b = direct.state_dict(), later.state_dict()
+    assert direct.pos_embed.dtype == torch.float32 and a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)

@@ -303,8 +303,8 @@ def configure_attention(model: "torch.nn.Module", mode: str, device: torch.devic
     is slow for the short sequences of MAE-style training (measured fwd+bwd, bf16, one thread:
     50 visible tokens 18.7 vs 3.4 ms, the 10 of a 95 %-masked frame 7.7 vs 1.0 ms, the
     decoders' 197 tokens 68 vs 40 ms per call), which makes the CPU STP step ~1.4x faster.
-    Sets the ``fused_attn`` switch of every attention module that has one (timm's
-    ``Attention``; the model's own blocks where they honour it). Returns whether fused is used.
+    Sets the ``fused_attn`` switch of every attention module that has one (the
+    blocks' ``Attention`` and the decoders' cross-attention). Returns whether fused is used.
     """
     fused = device.type == "cuda" if mode == "auto" else mode == "fused"
     for m in model.modules():

@@ -32,8 +32,6 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Set, Tuple, Uni
 
 import torch
 import torch.nn.functional as F
-from timm.layers import Mlp
-from timm.models.vision_transformer import Attention, Block
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
@@ -43,6 +41,7 @@ from ..errors import CheckpointError, NoPretrainedWeightsError
 from ..layout import (Shape, describe_problems, encoder_layout, full_layout, infer_arch,
                       is_encoder_key, layout_problems, sincos_pos_table, split_encoder, strip_wrapper_prefixes)
 from ..registry import FULL_FILE, ArchConfig, DecoderConfig, get_variant, is_registered, resolve_source
+from ..vit import Attention, Block, Mlp
 from .masking import masked_mse, num_kept, pixel_target, random_masking
 
 logger = logging.getLogger(__name__)
