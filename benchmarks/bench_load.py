@@ -74,6 +74,7 @@ CHILD = textwrap.dedent("""
     t3 = time.perf_counter()
     enc = stp_hub.load_stp(args['source'], **args.get('kwargs', {}))
     t4 = time.perf_counter()
+    m_load = mem()
     with torch.inference_mode():
         y = enc(torch.zeros(1, 3, 224, 224))
     t5 = time.perf_counter()
@@ -81,7 +82,9 @@ CHILD = textwrap.dedent("""
     print(json.dumps({'import_torch_s': t1 - t0, 'import_stp_hub_s': t3 - t2, 'load_stp_s': t4 - t3,
                       'first_forward_s': t5 - t4, 'warm_s': t5 - t2, 'rss_before_mb': m0['VmRSS'],
                       'rss_after_mb': m1['VmRSS'], 'peak_mb': m1['VmHWM'],
-                      'peak_extra_mb': m1['VmHWM'] - m0['VmRSS'], 'converted': str(enc.source_info.get('converted')),
+                      'peak_extra_mb': m1['VmHWM'] - m0['VmRSS'], 'load_peak_extra_mb': m_load['VmHWM'] - m0['VmRSS'],
+                      'weights_mb': sum(t.numel() * t.element_size() for t in enc.state_dict().values()) / 1e6,
+                      'converted': str(enc.source_info.get('converted')),
                       'container': enc.source_info.get('container'), 'finite': bool(torch.isfinite(y).all())}))
 """)
 
@@ -217,7 +220,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         for label, source, kw, pre in (("warm_hf_cache", "vit-b16", None, False),
                                        ("warm_hf_cache_bf16", "vit-b16", {"dtype": "bf16"}, False),
                                        ("warm_local_file", str(files["stp_vitb_encoder.pth"]), None, False),
-                                       ("memory_hf_cache", "vit-b16", None, True)):
+                                       ("memory_hf_cache", "vit-b16", None, True),
+                                       ("memory_hf_cache_bf16", "vit-b16", {"dtype": "bf16"}, True)):
             if label == "warm_local_file":  # its own identity (sha256, memoised) -> its own conversion
                 run_child(source, env, preimport=False, threads=args.threads)
             rs = [run_child(source, env, preimport=pre, kwargs=kw, threads=args.threads) for _ in range(args.repeats)]
@@ -239,7 +243,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             shutil.rmtree(tmp, ignore_errors=True)
     out["load_average_end"] = load_average()
     w = out["warm_hf_cache"]
-    mem = out["memory_hf_cache"]
+    mem, mem16 = out["memory_hf_cache"], out["memory_hf_cache_bf16"]
     goals = {
         "warm_s": {"value": w["warm_s"], "goal": f"<= {GOALS['warm_s']}", "met": w["warm_s"] <= GOALS["warm_s"]},
         "warm_s_after_imports": {"value": w["load_stp_s"] + w["first_forward_s"], "goal": "(informational)",
@@ -247,6 +251,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         "peak_rss_x_weights": {"value": mem["peak_extra_mb"] / out["encoder_weights_mb"],
                                "goal": f"<= {GOALS['peak_rss_x_weights']}",
                                "met": mem["peak_extra_mb"] / out["encoder_weights_mb"] <= GOALS["peak_rss_x_weights"]},
+        # bf16: the load (read + cast) against the float32 weights the file holds, and against
+        # the bf16 module itself (the stricter reading of "the encoder's weights")
+        "bf16_load_peak_x_fp32_weights": {"value": mem16["load_peak_extra_mb"] / out["encoder_weights_mb"],
+                                          "goal": f"<= {GOALS['peak_rss_x_weights']}",
+                                          "met": mem16["load_peak_extra_mb"] / out["encoder_weights_mb"]
+                                          <= GOALS["peak_rss_x_weights"]},
+        "bf16_load_peak_x_bf16_weights": {"value": mem16["load_peak_extra_mb"] / mem16["weights_mb"],
+                                          "goal": f"<= {GOALS['peak_rss_x_weights']}",
+                                          "met": mem16["load_peak_extra_mb"] / mem16["weights_mb"]
+                                          <= GOALS["peak_rss_x_weights"]},
+        "bf16_peak_incl_first_forward_x_bf16_weights": {"value": mem16["peak_extra_mb"] / mem16["weights_mb"],
+                                                        "goal": "(informational)", "met": None},
     }
     if "training_first" in out:
         extra = max(out["training_first"]["peak_extra_mb"], out["training_warm"]["peak_extra_mb"])
@@ -269,18 +285,21 @@ def report(out: Dict[str, Any]) -> str:
              f"encoder weights: {out['encoder_weights_mb']:.0f} MB (float32)"
              + (f"; training checkpoint: {out['training_checkpoint_mb']:.0f} MB" if "training_checkpoint_mb" in out else ""),
              "(MB = 10^6 bytes)", "",
-             "| path | import torch (excl.) | import stp_hub | load_stp | first forward | warm total | peak RSS above start |",
-             "|---|---|---|---|---|---|---|"]
+             "| path | import torch (excl.) | import stp_hub | load_stp | first forward | warm total "
+             "| peak RSS above start: load / + first forward | module weights |",
+             "|---|---|---|---|---|---|---|---|"]
     for label in ("cold", "warm_hf_cache", "warm_hf_cache_bf16", "warm_local_file", "memory_hf_cache",
-                  "training_first", "training_warm"):
+                  "memory_hf_cache_bf16", "training_first", "training_warm"):
         if label not in out:
             continue
         r = out[label]
         lines.append(f"| {label} | {r['import_torch_s']:.2f} s | {r['import_stp_hub_s']:.2f} s | {r['load_stp_s']:.2f} s | "
-                     f"{r['first_forward_s']:.2f} s | {r['warm_s']:.2f} s | {r['peak_extra_mb']:.0f} MB |")
+                     f"{r['first_forward_s']:.2f} s | {r['warm_s']:.2f} s | {r['load_peak_extra_mb']:.0f} MB / "
+                     f"{r['peak_extra_mb']:.0f} MB | {r['weights_mb']:.0f} MB |")
     lines.append("")
-    lines.append("(memory_hf_cache and training_* import stp_hub before the start mark, so their 'peak RSS above "
-                 "start' is load memory only; the other rows include the imports.)")
+    lines.append("(memory_* and training_* import stp_hub before the start mark, so their 'peak RSS above "
+                 "start' is load memory only; the other rows include the imports. 'load' ends when load_stp returns; "
+                 "the first forward adds activations and, in bf16, the linear weights re-laid out once for AMX.)")
     lines.append("Goals: " + "; ".join(
         f"{k} {('MET' if v['met'] else 'NOT MET') if v['met'] is not None else ''} ({v['value']:.3g} {v['goal']})"
         for k, v in out["goals"].items()))

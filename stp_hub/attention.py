@@ -15,7 +15,7 @@ that forward is always the eager one, even after ``compile_for_inference``.
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence, Tuple, Union
+from typing import Any, Sequence, Tuple, Union
 
 import numpy as np
 import torch

@@ -16,7 +16,7 @@ import warnings
 from contextlib import contextmanager, nullcontext as _nullcontext
 from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Dict, Iterable, Iterator, List, Mapping, Optional, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, Mapping, Optional, Tuple, Union
 
 import torch
 import torch.nn.functional as F

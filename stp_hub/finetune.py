@@ -22,7 +22,6 @@ from __future__ import annotations
 
 from typing import Any, Dict, Iterable, List, Optional, Tuple
 
-import torch
 from torch import nn
 
 __all__ = ["layer_id", "param_groups", "set_drop_path"]
