@@ -616,11 +616,24 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
                 return eager(x, *extra)
         try:
             with self._compile_config():
-                return self._compiled["fn"](kind, x, *extra)
+                return self._compiled_in_chunks(kind, x, *extra)
         except Exception as e:  # noqa: BLE001
             out = eager(x, *extra)  # a genuinely bad input raises here, exactly as without compile
             self._compile_failed(e)
             return out
+
+    def _compiled_in_chunks(self, kind: str, x: torch.Tensor, *extra: Any) -> torch.Tensor:
+        """The compiled features; on CPU a large batch runs as chunks of ~FUSED_ROWS token rows.
+
+        The same rule as the eager fused blocks: the CPU matmuls are fastest at 1.5k-3k rows,
+        and a fixed chunk size keeps the compiled shapes few (the chunk and one remainder).
+        """
+        fn = self._compiled["fn"]
+        tokens = 1 + (x.shape[-2] // self.patch_size) * (x.shape[-1] // self.patch_size)
+        step = max(1, FUSED_ROWS // tokens)
+        if x.device.type != "cpu" or x.shape[0] <= step:
+            return fn(kind, x, *extra)
+        return torch.cat([fn(kind, x[i:i + step], *extra) for i in range(0, x.shape[0], step)], 0)
 
     def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):  # type: ignore[override]
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)

@@ -282,6 +282,25 @@ def test_compiled_plumbing_matches_eager_and_follows_weight_changes():
     pickle.loads(pickle.dumps(enc))
 
 
+def test_compiled_path_runs_a_large_cpu_batch_in_fixed_chunks(monkeypatch):
+    """Like the eager fused blocks, the compiled call sees chunks of ~FUSED_ROWS token rows
+    (here forced to 2 images): chunks 2, 2, 1 for 5 images, and the same features."""
+    import stp_hub.encoder as encoder_mod
+
+    enc = tiny_encoder(seed=3)
+    imgs = uint8_images(5)
+    want = enc.extract(imgs)
+    monkeypatch.setattr(encoder_mod, "FUSED_ROWS", 2 * 197)
+    enc.compile_for_inference(backend="eager")
+    enc.extract(imgs[:1])  # builds the compiled callable
+    seen = []
+    inner = enc._compiled["fn"]
+    enc._compiled["fn"] = lambda kind, x, *extra: seen.append(x.shape[0]) or inner(kind, x, *extra)
+    got = enc.extract(imgs)
+    assert seen == [2, 2, 1]
+    assert (got - want).abs().max().item() <= FOLD_TOL
+
+
 def test_load_stp_compile_flag():
     enc = load_stp("vit-b16", pretrained=False, compile=True)
     assert enc.is_compiled and enc._compile_opts["freezing"] is True
