@@ -21,6 +21,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
 
+from ._atomic import atomic_path, atomic_write_bytes  # noqa: F401 -- atomic_write_bytes: re-exported
 from .errors import CheckpointError
 from .layout import (describe_problems, encoder_layout, full_layout, infer_arch, layout_problems,
                      sincos_pos_table, split_encoder, strip_wrapper_prefixes)
@@ -337,36 +338,12 @@ def check_full_layout(ckpt: Checkpoint, arch: ArchConfig, dec: DecoderConfig = D
 
 
 # ---------------------------------------------------------------------------- writing
-def atomic_write_bytes(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` via a temp file in the same folder and an atomic rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        with open(tmp, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
-
-
 def save_safetensors_atomic(sd: Mapping[str, torch.Tensor], path: Path,
                             metadata: Optional[Mapping[str, str]] = None) -> None:
     from safetensors.torch import save_file
 
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    try:
-        save_file({k: v.detach().contiguous() for k, v in sd.items()}, str(tmp),
-                  metadata=dict(metadata or {}))
-        with open(tmp, "rb+") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path) as tmp:
+        save_file({k: v.detach().contiguous() for k, v in sd.items()}, str(tmp), metadata=dict(metadata or {}))
 
 
 def safetensors_metadata(arch: ArchConfig, data_config: DataConfig, **extra: Any) -> Dict[str, str]:

@@ -23,6 +23,7 @@ from typing import Any, Optional, Tuple, Union
 import torch
 from torch import nn
 
+from ._atomic import atomic_path
 from .errors import STPHubError
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -113,18 +114,12 @@ def export_onnx(enc_or_source: Any, path: PathLike, *, dynamic_batch: bool = Fal
                         dynamo=True, external_data=False, verbose=False)
     if dynamic_batch:
         kwargs["dynamic_shapes"] = ({0: torch.export.Dim("batch", min=1, max=65536)},)
-    target.parent.mkdir(parents=True, exist_ok=True)
-    tmp = target.with_name(f".{target.stem}.{os.getpid()}.tmp.onnx")
-    try:
+    with atomic_path(target, suffix=".onnx") as tmp:  # checked before it replaces anything
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the exporter's deprecation chatter, not the user's problem
             torch.onnx.export(module, (example,), str(tmp), **kwargs)
         diff = check_onnx(tmp, enc, batch_sizes=(1, 3) if dynamic_batch else (batch_size,),
                           image_size=(h, w), atol=atol) if check else None
-        os.replace(tmp, target)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
     shape = ("batch" if dynamic_batch else batch_size, 3, h, w)
     return ONNXExport(target, opset, dynamic_batch, shape, enc.embed_dim, diff)
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Dict, List, Optional, Sequence, Tuple, Union
 
+from ._atomic import atomic_write_bytes
 from .errors import DownloadVerificationError, WeightsUnavailableError
 from .registry import ENV_REPO_ID, ENV_REVISION, HubSource
 
@@ -125,10 +126,7 @@ def _read_json(path: Path) -> Dict:
 
 def _write_json_atomic(path: Path, data: Dict) -> None:
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-        tmp.write_text(json.dumps(data, indent=1))
-        os.replace(tmp, path)
+        atomic_write_bytes(path, json.dumps(data, indent=1).encode())
     except OSError as e:  # a read-only cache must not break loading
         logger.debug("could not write %s: %s", path, e)
 

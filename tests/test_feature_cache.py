@@ -414,3 +414,23 @@ def test_a_killed_build_resumes(tmp_path):
     got = FeatureCache(enc, cache_dir, on_stale="error", progress=False).load()
     data = np.load(root / "ep0.npz")
     torch.testing.assert_close(got[0]["features"][:, 0], encode(enc, data["images"]), atol=1e-5, rtol=1e-5)
+
+
+def test_build_removes_temp_files_of_a_killed_build_but_not_of_a_live_writer(demos, tmp_path):
+    """A build killed mid-write leaves ``.NAME.PID.TID.tmp``; the next build removes it when PID is
+    gone, and leaves a concurrent (live) writer's temp file alone."""
+    import subprocess
+    import sys
+
+    root, _ = demos
+    cache_dir = tmp_path / "cache"
+    cache_dir.mkdir()
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    stale = cache_dir / f".episode_0.safetensors.{dead.pid}.140000.tmp"
+    live = cache_dir / ".episode_1.safetensors.1.140000.tmp"  # pid 1 is always alive
+    user_file = cache_dir / "notes.tmp"  # not one of ours: never touched
+    for p in (stale, live, user_file):
+        p.write_bytes(b"partial")
+    FeatureCache(tiny_encoder(), cache_dir, progress=False).build(root)
+    assert not stale.exists() and live.exists() and user_file.exists()

@@ -40,6 +40,7 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
+from .._atomic import remove_stale_temp_files
 from ..errors import STPHubError
 
 logger = logging.getLogger(__name__)
@@ -376,6 +377,7 @@ class FeatureCache:
         from ..checkpoints import save_safetensors_atomic
 
         paths = self._resolve(episodes)
+        remove_stale_temp_files(self.cache_dir)  # what a killed build was writing
         key = self.key
         khash = _key_hash(key)
         report = BuildReport(self.cache_dir)

@@ -30,6 +30,7 @@ from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 import numpy as np
 import torch
 
+from .._atomic import atomic_path, is_temp_file
 from ..errors import CheckpointError
 
 logger = logging.getLogger(__name__)
@@ -42,47 +43,14 @@ PathLike = Union[str, "os.PathLike[str]"]
 FORMAT_VERSION = 1
 LAST_NAME = "last.pth"
 _PERIODIC = re.compile(r"^checkpoint-(\d+)\.pth$")
-_TEMP = re.compile(r"^\..+\.tmp$")
 
 
 # ---------------------------------------------------------------------------- atomic writes
-def _fsync_dir(path: Path) -> None:
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:  # e.g. Windows: directories cannot be opened; rename is still atomic
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _temp_path(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
-def is_temp_file(path: PathLike) -> bool:
-    """Whether ``path`` is one of the hidden temp files an interrupted save can leave."""
-    return bool(_TEMP.match(Path(path).name))
-
-
 def atomic_torch_save(obj: Any, path: PathLike) -> Path:
     """``torch.save`` to a temp file in the same folder, fsync, rename over ``path``, fsync the folder."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = _temp_path(path)
-    try:
-        with open(tmp, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-        _fsync_dir(path.parent)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(path, durable_dir=True) as tmp:
+        torch.save(obj, tmp)
     return path
 
 
@@ -94,24 +62,13 @@ def atomic_link(src: PathLike, dst: PathLike) -> Path:
     is replaced by one rename, so a reader sees the old or the new file.
     """
     src, dst = Path(src), Path(dst)
-    tmp = _temp_path(dst)
-    try:
-        if tmp.exists():
-            tmp.unlink()
+    with atomic_path(dst, durable_dir=True) as tmp:
         try:
             os.link(src, tmp)
         except OSError:
             import shutil
 
-            with open(src, "rb") as fi, open(tmp, "wb") as fo:
-                shutil.copyfileobj(fi, fo, 16 << 20)
-                fo.flush()
-                os.fsync(fo.fileno())
-        os.replace(tmp, dst)
-        _fsync_dir(dst.parent)
-    finally:
-        if tmp.exists():
-            tmp.unlink()
+            shutil.copyfile(src, tmp)
     return dst
 
 
