@@ -38,6 +38,7 @@ sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # the independent explicit-attention reference
 
 from stp_hub import load_stp  # noqa: E402
+from stp_hub._atomic import atomic_write_bytes  # noqa: E402
 from stp_hub.transforms import Preprocessor  # noqa: E402
 
 GOALS = {"fp32_b32_roofline": 0.85, "bf16_b32_roofline": 0.60, "b1_vs_b32_per_image": 1.5,
@@ -398,9 +399,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(text)
     out["report"] = text
     if args.json:
-        tmp = Path(args.json).with_name(f".{Path(args.json).name}.tmp")
-        tmp.write_text(json.dumps(out, indent=1, default=str))
-        os.replace(tmp, args.json)
+        atomic_write_bytes(args.json, json.dumps(out, indent=1, default=str).encode())
     return 0
 
 

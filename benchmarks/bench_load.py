@@ -120,6 +120,14 @@ def make_hf_cache(hf_home: Path, files: Dict[str, Path]) -> Path:
     return repo
 
 
+def at_most(value: float, limit: float, *, approx: bool = False) -> Dict[str, Any]:
+    return {"value": value, "goal": f"<= {'~' if approx else ''}{limit}", "met": value <= limit}
+
+
+def informational(value: float) -> Dict[str, Any]:
+    return {"value": value, "goal": "(informational)", "met": None}
+
+
 def median_of(runs: List[Dict[str, Any]]) -> Dict[str, Any]:
     keys = [k for k, v in runs[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
     return {k: statistics.median(r[k] for r in runs) for k in keys}
@@ -186,7 +194,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--json", default=None, help="also write all figures to this JSON file")
     args = ap.parse_args(argv)
 
-    sys.path.insert(0, str(ROOT / "tests"))
+    sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
     from _published import random_state_dict, write_encoder_pth, write_training_checkpoint
 
     tmp = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="stp_bench_load_"))
@@ -244,38 +252,28 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     out["load_average_end"] = load_average()
     w = out["warm_hf_cache"]
     mem, mem16 = out["memory_hf_cache"], out["memory_hf_cache_bf16"]
+    rss, fp32_mb = GOALS["peak_rss_x_weights"], out["encoder_weights_mb"]
     goals = {
-        "warm_s": {"value": w["warm_s"], "goal": f"<= {GOALS['warm_s']}", "met": w["warm_s"] <= GOALS["warm_s"]},
-        "warm_s_after_imports": {"value": w["load_stp_s"] + w["first_forward_s"], "goal": "(informational)",
-                                 "met": None},
-        "peak_rss_x_weights": {"value": mem["peak_extra_mb"] / out["encoder_weights_mb"],
-                               "goal": f"<= {GOALS['peak_rss_x_weights']}",
-                               "met": mem["peak_extra_mb"] / out["encoder_weights_mb"] <= GOALS["peak_rss_x_weights"]},
+        "warm_s": at_most(w["warm_s"], GOALS["warm_s"]),
+        "warm_s_after_imports": informational(w["load_stp_s"] + w["first_forward_s"]),
+        "peak_rss_x_weights": at_most(mem["peak_extra_mb"] / fp32_mb, rss),
         # bf16: the load (read + cast) against the float32 weights the file holds, and against
         # the bf16 module itself (the stricter reading of "the encoder's weights")
-        "bf16_load_peak_x_fp32_weights": {"value": mem16["load_peak_extra_mb"] / out["encoder_weights_mb"],
-                                          "goal": f"<= {GOALS['peak_rss_x_weights']}",
-                                          "met": mem16["load_peak_extra_mb"] / out["encoder_weights_mb"]
-                                          <= GOALS["peak_rss_x_weights"]},
-        "bf16_load_peak_x_bf16_weights": {"value": mem16["load_peak_extra_mb"] / mem16["weights_mb"],
-                                          "goal": f"<= {GOALS['peak_rss_x_weights']}",
-                                          "met": mem16["load_peak_extra_mb"] / mem16["weights_mb"]
-                                          <= GOALS["peak_rss_x_weights"]},
-        "bf16_peak_incl_first_forward_x_bf16_weights": {"value": mem16["peak_extra_mb"] / mem16["weights_mb"],
-                                                        "goal": "(informational)", "met": None},
+        "bf16_load_peak_x_fp32_weights": at_most(mem16["load_peak_extra_mb"] / fp32_mb, rss),
+        "bf16_load_peak_x_bf16_weights": at_most(mem16["load_peak_extra_mb"] / mem16["weights_mb"], rss),
+        "bf16_peak_incl_first_forward_x_bf16_weights": informational(mem16["peak_extra_mb"] / mem16["weights_mb"]),
     }
     if "training_first" in out:
         extra = max(out["training_first"]["peak_extra_mb"], out["training_warm"]["peak_extra_mb"])
-        goals["training_extra_mb"] = {"value": extra, "goal": f"<= ~{GOALS['training_extra_mb']}",
-                                      "met": extra <= GOALS["training_extra_mb"]}
+        goals["training_extra_mb"] = at_most(extra, GOALS["training_extra_mb"], approx=True)
     out["goals"] = goals
     text = report(out)
     print(text)
     out["report"] = text
     if args.json:
-        tmpj = Path(args.json).with_name(f".{Path(args.json).name}.tmp")
-        tmpj.write_text(json.dumps(out, indent=1, default=str))
-        os.replace(tmpj, args.json)
+        from stp_hub._atomic import atomic_write_bytes
+
+        atomic_write_bytes(args.json, json.dumps(out, indent=1, default=str).encode())
     return 0
 
 

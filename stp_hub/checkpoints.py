@@ -21,7 +21,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
 
-from ._atomic import atomic_path, atomic_write_bytes  # noqa: F401 -- atomic_write_bytes: re-exported
+from ._atomic import atomic_path, atomic_write_bytes
 from .errors import CheckpointError
 from .layout import (describe_problems, encoder_layout, full_layout, infer_arch, layout_problems,
                      sincos_pos_table, split_encoder, strip_wrapper_prefixes)

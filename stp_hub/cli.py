@@ -14,6 +14,8 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
+from ._atomic import atomic_write_bytes
+
 IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif", ".ppm", ".pgm")
 OUT_FORMATS = (".npy", ".safetensors", ".pt")
 
@@ -68,7 +70,7 @@ def write_features(out: Path, feats: Any, files: Sequence[str], meta: Dict[str, 
     import numpy as np
     import torch
 
-    from .checkpoints import atomic_write_bytes, save_safetensors_atomic
+    from .checkpoints import save_safetensors_atomic
 
     suffix = out.suffix.lower()
     record = {**meta, "files": list(files), "shape": list(feats.shape)}
@@ -185,7 +187,6 @@ def cmd_attention(args: argparse.Namespace) -> int:
     import io  # only now: argument errors above are reported without the torch import
 
     from .attention import attention_picture
-    from .checkpoints import atomic_write_bytes
     from .loader import load_stp
     from .transforms import load_image
 

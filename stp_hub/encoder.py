@@ -133,14 +133,14 @@ _EPOCHS = itertools.count()
 
 
 def _plain_block(blk: nn.Module) -> bool:
-    """A stock pre-norm block (no layer scale, q/k norm, gate or approximate GELU), in eval mode."""
+    """A stock pre-norm block in eval mode: no module swapped in for a no-op (layer scale, q/k norm,
+    drop path), fused attention, exact GELU."""
     a, m = getattr(blk, "attn", None), getattr(blk, "mlp", None)
     if type(blk) is not Block or type(a) is not Attention or type(m) is not Mlp or blk.training:
         return False
-    identities = (blk.ls1, blk.ls2, blk.drop_path1, blk.drop_path2, a.q_norm, a.k_norm,
-                  getattr(a, "norm", nn.Identity()), m.norm)
-    return (all(isinstance(i, nn.Identity) for i in identities) and getattr(a, "gate", None) is None
-            and getattr(a, "fused_attn", True) and isinstance(m.act, nn.GELU) and m.act.approximate == "none"
+    identities = (blk.ls1, blk.ls2, blk.drop_path1, blk.drop_path2, a.q_norm, a.k_norm, a.norm, m.norm)
+    return (all(isinstance(i, nn.Identity) for i in identities)
+            and a.fused_attn and isinstance(m.act, nn.GELU) and m.act.approximate == "none"
             and all(isinstance(n, nn.LayerNorm) for n in (blk.norm1, blk.norm2))
             and all(isinstance(lin, nn.Linear) and lin.bias is not None for lin in (a.qkv, a.proj, m.fc1, m.fc2)))
 

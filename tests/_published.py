@@ -142,6 +142,26 @@ def _grid(img, patch) -> Tuple[int, int]:
     return h // patch, w // patch
 
 
+def _norm2_mlp(s: "OrderedDict[str, Tuple[int, ...]]", p: str, d: int, h: int) -> None:
+    s[p + "norm2.weight"] = (d,)
+    s[p + "norm2.bias"] = (d,)
+    s[p + "mlp.fc1.weight"] = (h, d)
+    s[p + "mlp.fc1.bias"] = (h,)
+    s[p + "mlp.fc2.weight"] = (d, h)
+    s[p + "mlp.fc2.bias"] = (d,)
+
+
+def _vit_block(s: "OrderedDict[str, Tuple[int, ...]]", p: str, d: int, h: int) -> None:
+    """A pre-norm block's keys in the spec's order: norm1, attn (fused qkv), norm2, mlp."""
+    s[p + "norm1.weight"] = (d,)
+    s[p + "norm1.bias"] = (d,)
+    s[p + "attn.qkv.weight"] = (3 * d, d)
+    s[p + "attn.qkv.bias"] = (3 * d,)
+    s[p + "attn.proj.weight"] = (d, d)
+    s[p + "attn.proj.bias"] = (d,)
+    _norm2_mlp(s, p, d, h)
+
+
 def layout_shapes(kind: str = "full", *, embed_dim: int = 768, depth: int = 12,
                   num_heads: int = 12, patch: int = 16, img=224, dec_dim: int = 512,
                   dec_depth: int = 8, mlp_ratio: int = 4, dec_heads: int = 16,
@@ -172,19 +192,7 @@ def layout_shapes(kind: str = "full", *, embed_dim: int = 768, depth: int = 12,
     s["patch_embed.proj.weight"] = (D, in_chans, patch, patch)
     s["patch_embed.proj.bias"] = (D,)
     for b in range(depth):
-        p = f"blocks.{b}."
-        s[p + "norm1.weight"] = (D,)
-        s[p + "norm1.bias"] = (D,)
-        s[p + "attn.qkv.weight"] = (3 * D, D)
-        s[p + "attn.qkv.bias"] = (3 * D,)
-        s[p + "attn.proj.weight"] = (D, D)
-        s[p + "attn.proj.bias"] = (D,)
-        s[p + "norm2.weight"] = (D,)
-        s[p + "norm2.bias"] = (D,)
-        s[p + "mlp.fc1.weight"] = (H, D)
-        s[p + "mlp.fc1.bias"] = (H,)
-        s[p + "mlp.fc2.weight"] = (D, H)
-        s[p + "mlp.fc2.bias"] = (D,)
+        _vit_block(s, f"blocks.{b}.", D, H)
     s["norm.weight"] = (D,)
     s["norm.bias"] = (D,)
     if kind == "encoder":
@@ -197,19 +205,7 @@ def layout_shapes(kind: str = "full", *, embed_dim: int = 768, depth: int = 12,
     s["mask_token"] = (1, 1, Dd)
     s["decoder_pos_embed"] = (1, n_tok, Dd)
     for b in range(dec_depth):
-        p = f"decoder_blocks_1.{b}."
-        s[p + "norm1.weight"] = (Dd,)
-        s[p + "norm1.bias"] = (Dd,)
-        s[p + "attn.qkv.weight"] = (3 * Dd, Dd)
-        s[p + "attn.qkv.bias"] = (3 * Dd,)
-        s[p + "attn.proj.weight"] = (Dd, Dd)
-        s[p + "attn.proj.bias"] = (Dd,)
-        s[p + "norm2.weight"] = (Dd,)
-        s[p + "norm2.bias"] = (Dd,)
-        s[p + "mlp.fc1.weight"] = (Hd, Dd)
-        s[p + "mlp.fc1.bias"] = (Hd,)
-        s[p + "mlp.fc2.weight"] = (Dd, Hd)
-        s[p + "mlp.fc2.bias"] = (Dd,)
+        _vit_block(s, f"decoder_blocks_1.{b}.", Dd, Hd)
     for b in range(dec_depth):
         p = f"decoder_blocks_2.{b}."
         s[p + "norm1.weight"] = (Dd,)
@@ -228,12 +224,7 @@ def layout_shapes(kind: str = "full", *, embed_dim: int = 768, depth: int = 12,
         s[p + "query_norm.bias"] = (Dd,)
         s[p + "context_norm.weight"] = (Dd,)
         s[p + "context_norm.bias"] = (Dd,)
-        s[p + "norm2.weight"] = (Dd,)
-        s[p + "norm2.bias"] = (Dd,)
-        s[p + "mlp.fc1.weight"] = (Hd, Dd)
-        s[p + "mlp.fc1.bias"] = (Hd,)
-        s[p + "mlp.fc2.weight"] = (Dd, Hd)
-        s[p + "mlp.fc2.bias"] = (Dd,)
+        _norm2_mlp(s, p, Dd, Hd)
     s["decoder_norm.weight"] = (Dd,)
     s["decoder_norm.bias"] = (Dd,)
     pix = patch * patch * in_chans

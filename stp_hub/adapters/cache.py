@@ -40,7 +40,7 @@ import torch
 from torch import nn
 from torch.utils.data import Dataset
 
-from .._atomic import remove_stale_temp_files
+from .._atomic import atomic_write_bytes, remove_stale_temp_files
 from ..errors import STPHubError
 
 logger = logging.getLogger(__name__)
@@ -312,8 +312,6 @@ class FeatureCache:
         return _read_manifest(self.cache_dir)
 
     def _write_manifest(self, m: Mapping[str, Any]) -> None:
-        from ..checkpoints import atomic_write_bytes
-
         atomic_write_bytes(self.manifest_path, (json.dumps(m, indent=1, sort_keys=True) + "\n").encode())
 
     def _entry_file(self, source: Path) -> str:

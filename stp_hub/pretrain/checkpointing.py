@@ -37,7 +37,7 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["FORMAT_VERSION", "LAST_NAME", "atomic_torch_save", "atomic_link", "capture_rng_state",
            "restore_rng_state", "checkpoint_name", "list_checkpoints", "find_checkpoint", "load_checkpoint",
-           "is_run_checkpoint", "clean_temp_files", "prune_checkpoints", "is_temp_file"]
+           "is_run_checkpoint", "prune_checkpoints", "is_temp_file"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 FORMAT_VERSION = 1
@@ -180,21 +180,6 @@ def _step_of(path: Path) -> int:
 
 
 # ---------------------------------------------------------------------------- housekeeping
-def clean_temp_files(run_dir: PathLike) -> List[Path]:
-    """Delete the temp files an interrupted save left behind; returns what was removed."""
-    removed = []
-    run = Path(run_dir)
-    if run.is_dir():
-        for p in run.iterdir():
-            if is_temp_file(p) and p.is_file():
-                try:
-                    p.unlink()
-                    removed.append(p)
-                except OSError as e:  # pragma: no cover - permissions
-                    logger.warning("could not remove the stale temp file %s: %s", p, e)
-    return removed
-
-
 def prune_checkpoints(run_dir: PathLike, keep_last: Optional[int]) -> List[Path]:
     """Keep the newest ``keep_last`` periodic checkpoints (``None``/0: keep all); ``last.pth`` stays."""
     if not keep_last or keep_last < 1:

@@ -18,6 +18,8 @@ import sys
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
+from .._atomic import atomic_write_bytes
+
 PROG = "stp-pretrain"
 
 
@@ -153,7 +155,6 @@ def _arch_opts(args: argparse.Namespace) -> Any:
 
 # ---------------------------------------------------------------------------- visualize
 def cmd_visualize(args: argparse.Namespace) -> int:
-    from ..checkpoints import atomic_write_bytes
     from .export import load_model_from_checkpoint
     from .visualize import render_prediction_grid
 

@@ -37,6 +37,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader, DistributedSampler
 
+from .._atomic import atomic_write_bytes, remove_stale_temp_files
 from ..errors import STPHubError
 from ..registry import ArchConfig, DecoderConfig, get_variant, is_registered, list_models
 from . import checkpointing as ckio
@@ -649,12 +650,10 @@ class Trainer:
             raise ConfigError(f"--out {run} already holds checkpoints of a run; continue it with --resume {run} or "
                               "choose a new directory")
         run.mkdir(parents=True, exist_ok=True)
-        removed = ckio.clean_temp_files(run)
+        removed = remove_stale_temp_files(run)
         if removed:
             logger.info("removed %d temp file(s) left by an interrupted save", len(removed))
         cfg_record = {**self.cfg.to_dict(), "resolved": self._meta_common()}
-        from ..checkpoints import atomic_write_bytes
-
         atomic_write_bytes(run / RUN_CONFIG_NAME, (json.dumps(cfg_record, indent=2) + "\n").encode())
         log = run / LOG_NAME
         if self.cfg.resume and log.exists():  # drop what a killed run logged after its last checkpoint
