@@ -291,8 +291,8 @@ def evaluate_goals(out: Dict[str, Any]) -> Dict[str, Any]:
     by = {(r["dtype"], r["batch"]): r for r in out["results"]}
     big = max(r["batch"] for r in out["results"])
     for dt, key in (("fp32", "fp32_b32_roofline"), ("bf16", "bf16_b32_roofline")):
-        if (dt, big) in by:
-            v = by[(dt, big)]["frac_roofline"]
+        if (dt, 32) in by:  # the goals are stated at batch 32
+            v = by[(dt, 32)]["frac_roofline"]
             goals[key] = {"value": v, "goal": f">= {GOALS[key]}", "met": v >= GOALS[key]}
     for dt in ("fp32", "bf16", "fp16"):
         if (dt, 1) in by and (dt, big) in by and big > 1:
