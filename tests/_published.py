@@ -57,6 +57,7 @@ __all__ = [
     "write_bare_state_dict",
     "write_safetensors",
     "write_all_containers",
+    "ContainersOnDemand",
 ]
 
 #: Where the published-layout description lives.
@@ -481,6 +482,20 @@ def write_safetensors(path: PathLike, sd: Mapping[str, torch.Tensor],
     return path
 
 
+def _container_writers(folder: Path, sd: Mapping[str, torch.Tensor], num_heads: int | None):
+    """``name -> (path, write)`` for every container; ``write()`` writes that one file."""
+    enc = encoder_keys(sd)
+    return {
+        "training": (folder / FILE_NAMES["training"], lambda p: write_training_checkpoint(p, sd)),
+        "full": (folder / FILE_NAMES["full"], lambda p: write_full_pth(p, sd)),
+        "encoder": (folder / FILE_NAMES["encoder"], lambda p: write_encoder_pth(p, sd, num_heads=num_heads)),
+        "bare_full": (folder / "bare_full.pth", lambda p: write_bare_state_dict(p, sd)),
+        "bare_encoder": (folder / "bare_encoder.pth", lambda p: write_bare_state_dict(p, enc)),
+        "safetensors_full": (folder / "full.safetensors", lambda p: write_safetensors(p, sd)),
+        "safetensors_encoder": (folder / "encoder.safetensors", lambda p: write_safetensors(p, enc)),
+    }
+
+
 def write_all_containers(folder: PathLike, sd: Mapping[str, torch.Tensor], *,
                          num_heads: int | None = None) -> Dict[str, Path]:
     """Write ``sd`` (full layout) in every container into ``folder``.
@@ -492,13 +507,31 @@ def write_all_containers(folder: PathLike, sd: Mapping[str, torch.Tensor], *,
     _check_full(sd)
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    enc = encoder_keys(sd)
-    return {
-        "training": write_training_checkpoint(folder / FILE_NAMES["training"], sd),
-        "full": write_full_pth(folder / FILE_NAMES["full"], sd),
-        "encoder": write_encoder_pth(folder / FILE_NAMES["encoder"], sd, num_heads=num_heads),
-        "bare_full": write_bare_state_dict(folder / "bare_full.pth", sd),
-        "bare_encoder": write_bare_state_dict(folder / "bare_encoder.pth", enc),
-        "safetensors_full": write_safetensors(folder / "full.safetensors", sd),
-        "safetensors_encoder": write_safetensors(folder / "encoder.safetensors", enc),
-    }
+    return {name: write(path) for name, (path, write) in _container_writers(folder, sd, num_heads).items()}
+
+
+class ContainersOnDemand(Mapping):
+    """The mapping :func:`write_all_containers` returns, but each file is written on first access.
+
+    Full-size ViT-B containers take 4.3 GB together (the training checkpoint alone
+    1.7 GB); a test run that needs only the encoder file should not pay for the rest.
+    """
+
+    def __init__(self, folder: PathLike, sd: Mapping[str, torch.Tensor], *, num_heads: int | None = None):
+        _check_full(sd)
+        self._folder = Path(folder)
+        self._writers = _container_writers(self._folder, sd, num_heads)
+        self._written: Dict[str, Path] = {}
+
+    def __getitem__(self, name: str) -> Path:
+        if name not in self._written:
+            path, write = self._writers[name]
+            self._folder.mkdir(parents=True, exist_ok=True)
+            self._written[name] = write(path)
+        return self._written[name]
+
+    def __iter__(self):
+        return iter(self._writers)
+
+    def __len__(self) -> int:
+        return len(self._writers)

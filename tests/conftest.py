@@ -10,7 +10,7 @@ import pytest
 
 sys.path.insert(0, str(Path(__file__).parent))
 
-from _published import random_state_dict, write_all_containers  # noqa: E402
+from _published import ContainersOnDemand, random_state_dict  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
@@ -29,8 +29,8 @@ def vitb_sd():
 
 @pytest.fixture(scope="session")
 def vitb_files(tmp_path_factory, vitb_sd):
-    """``vitb_sd`` written in every published container (training ckpt, stp_vitb.pth, ...)."""
-    return write_all_containers(tmp_path_factory.mktemp("vitb_ckpts"), vitb_sd)
+    """``vitb_sd`` in every published container (training ckpt, stp_vitb.pth, ...), each file written on first use."""
+    return ContainersOnDemand(tmp_path_factory.mktemp("vitb_ckpts"), vitb_sd)
 
 
 @pytest.fixture(scope="session")
@@ -40,10 +40,32 @@ def sample_photos():
     return [data.astronaut(), data.coffee(), data.chelsea()]
 
 
+_PEAK_DISK_GIB = 6.5  # measured: the full run's test files peak at ~6.2 GiB (tmp_path of passed tests is removed)
+
+
+def _free_disk_gib(config) -> tuple:
+    import shutil
+    import tempfile
+
+    tmp = str(config.option.basetemp or tempfile.gettempdir())
+    return tmp, shutil.disk_usage(tmp).free / 2**30
+
+
 def pytest_report_header(config):
     import torch
 
-    return f"torch {torch.__version__}, threads {torch.get_num_threads()}, cpus {os.cpu_count()}"
+    tmp, free = _free_disk_gib(config)
+    return [f"torch {torch.__version__}, threads {torch.get_num_threads()}, cpus {os.cpu_count()}",
+            f"free disk under {tmp}: {free:.1f} GiB (the full run peaks at ~{_PEAK_DISK_GIB} GiB)"]
+
+
+def pytest_sessionstart(session):
+    """Say up front (even under -q) when the disk cannot hold the full-size checkpoints."""
+    tmp, free = _free_disk_gib(session.config)
+    if free < _PEAK_DISK_GIB:
+        sys.stderr.write(f"\nWARNING: only {free:.1f} GiB free under {tmp}; the full-size ViT-B checkpoint "
+                         f"tests need ~{_PEAK_DISK_GIB} GiB and will fail with 'No space left on device'. "
+                         "Point --basetemp (or TMPDIR) at a larger disk.\n")
 
 
 @pytest.fixture()

@@ -391,6 +391,23 @@ def test_loss_helper():
 # containers
 # ---------------------------------------------------------------------------
 
+def test_containers_on_demand_write_only_what_is_asked_and_match_the_eager_writer(tmp_path, tiny_sd):
+    eager = pub.write_all_containers(tmp_path / "eager", tiny_sd)
+    lazy = pub.ContainersOnDemand(tmp_path / "lazy", tiny_sd)
+    assert set(lazy) == set(eager) and len(lazy) == len(eager)
+    assert not (tmp_path / "lazy").exists()  # nothing written until asked
+    enc = lazy["encoder"]
+    assert [p.name for p in (tmp_path / "lazy").iterdir()] == [enc.name]
+    assert lazy["encoder"] == enc  # written once, then served from memory
+    for name in eager:  # same file names and same tensors as the eager writer
+        assert lazy[name].name == eager[name].name
+        if name.startswith("safetensors"):
+            assert lazy[name].read_bytes() == eager[name].read_bytes()
+        elif name.startswith("bare"):
+            a, b = torch.load(lazy[name], weights_only=True), torch.load(eager[name], weights_only=True)
+            assert list(a) == list(b) and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_containers(tmp_path, tiny_sd):
     paths = pub.write_all_containers(tmp_path, tiny_sd)
     assert paths["training"].name == "lang_0.95_aug0.8_no_lang.pth"
