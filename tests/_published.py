@@ -530,6 +530,12 @@ class ContainersOnDemand(Mapping):
             self._written[name] = write(path)
         return self._written[name]
 
+    def release(self, name: str) -> None:
+        """Delete the file of ``name`` (if written); a later access writes it again."""
+        path = self._written.pop(name, None)
+        if path is not None:
+            path.unlink(missing_ok=True)
+
     def __iter__(self):
         return iter(self._writers)
 

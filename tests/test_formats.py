@@ -16,7 +16,26 @@ import stp_hub
 from stp_hub.transforms import Preprocessor
 
 CONTAINERS = ["training", "full", "encoder", "bare_full", "bare_encoder", "safetensors_full", "safetensors_encoder"]
+SHARED = ("encoder", "full")  # the hub tests serve these two; every other container is this module's alone
 TOL = 1e-4
+
+
+@pytest.fixture()
+def published(vitb_files):
+    """``vitb_files``, with the containers only this module uses deleted after each test.
+
+    Full-size containers are 0.3-1.7 GB each; keeping all of them for the whole session
+    doubled the suite's peak disk use.
+    """
+    used = []
+
+    def get(name):
+        used.append(name)
+        return vitb_files[name]
+
+    yield get
+    for name in set(used) - set(SHARED):
+        vitb_files.release(name)
 
 
 @pytest.fixture(scope="module")
@@ -32,16 +51,19 @@ def reference(vitb_sd, batch):
 
 @pytest.fixture(scope="module")
 def encoder_file_features(vitb_files, batch, tmp_path_factory):
-    import os
+    import shutil
 
-    os.environ["STP_HUB_CACHE"] = str(tmp_path_factory.mktemp("cache_encfile"))
-    with torch.no_grad():
-        return stp_hub.load_stp(vitb_files["encoder"])(batch)
+    cache = tmp_path_factory.mktemp("cache_encfile")
+    with pytest.MonkeyPatch.context() as mp, torch.no_grad():
+        mp.setenv("STP_HUB_CACHE", str(cache))
+        feats = stp_hub.load_stp(vitb_files["encoder"])(batch)
+    yield feats
+    shutil.rmtree(cache, ignore_errors=True)
 
 
 @pytest.mark.parametrize("container", CONTAINERS)
-def test_every_container_matches_reference(container, vitb_files, batch, reference, encoder_file_features):
-    enc = stp_hub.load_stp(vitb_files[container])
+def test_every_container_matches_reference(container, published, batch, reference, encoder_file_features):
+    enc = stp_hub.load_stp(published(container))
     assert not enc.training and all(not p.requires_grad for p in enc.parameters())
     with torch.no_grad():
         cls = enc(batch)
@@ -53,11 +75,11 @@ def test_every_container_matches_reference(container, vitb_files, batch, referen
     # The fixed table is the spec's formula and equals what the checkpoint stores.
     table = torch.from_numpy(sincos_table(14, 14, 768)).unsqueeze(0)
     assert torch.equal(enc.pos_embed, table)
-    assert torch.equal(enc.pos_embed, stp_hub.checkpoints.read_checkpoint(vitb_files[container]).state_dict["pos_embed"])
+    assert torch.equal(enc.pos_embed, stp_hub.checkpoints.read_checkpoint(published(container)).state_dict["pos_embed"])
 
 
-def test_training_checkpoint_reports_its_container_and_epoch(vitb_files):
-    enc = stp_hub.load_stp(vitb_files["training"])
+def test_training_checkpoint_reports_its_container_and_epoch(published):
+    enc = stp_hub.load_stp(published("training"))
     assert enc.source_info["container"] == "training"
     assert enc.source_info["epoch"] == 49
     assert enc.source_info["identity"].startswith("sha256:")
@@ -90,10 +112,10 @@ def test_corrupt_converted_cache_is_detected_and_rebuilt(vitb_files, batch, tmp_
 
 
 @pytest.mark.parametrize("container", ["training", "encoder"])
-def test_convert_round_trip_is_bit_identical(container, vitb_files, batch, tmp_path):
-    out = stp_hub.convert(vitb_files[container], tmp_path / "out")
+def test_convert_round_trip_is_bit_identical(container, published, batch, tmp_path):
+    out = stp_hub.convert(published(container), tmp_path / "out")
     assert (out / "config.json").is_file() and (out / "model.safetensors").is_file()
-    a, b = stp_hub.load_stp(vitb_files[container]), stp_hub.load_stp(out)
+    a, b = stp_hub.load_stp(published(container)), stp_hub.load_stp(out)
     for k, v in a.state_dict().items():
         assert torch.equal(v, b.state_dict()[k]), k
     with torch.no_grad():

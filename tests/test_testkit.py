@@ -399,6 +399,9 @@ def test_containers_on_demand_write_only_what_is_asked_and_match_the_eager_write
     enc = lazy["encoder"]
     assert [p.name for p in (tmp_path / "lazy").iterdir()] == [enc.name]
     assert lazy["encoder"] == enc  # written once, then served from memory
+    lazy.release("encoder")
+    assert not enc.exists()
+    assert lazy["encoder"] == enc and enc.is_file()  # written again on the next access
     for name in eager:  # same file names and same tensors as the eager writer
         assert lazy[name].name == eager[name].name
         if name.startswith("safetensors"):
