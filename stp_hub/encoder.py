@@ -120,16 +120,24 @@ def _mkldnn_fused(dtype: torch.dtype) -> bool:
     return _MKLDNN_OK[dtype]
 
 
-def _mkldnn_bf16() -> bool:
-    return _mkldnn_fused(torch.bfloat16)
-
-
 _MKLDNN_OK: Dict[torch.dtype, bool] = {}
 #: Token rows per fused chunk. oneDNN's bf16 (AMX) matmuls of ViT-B run at ~1.4-1.9 TFLOP/s
 #: on 2 Xeon cores for 1.5k-3k rows but drop to 0.5-1.0 TFLOP/s at 6.3k rows (batch 32, fc1/fc2);
 #: fp32 gains 3-7%. So a large batch goes through the blocks 8 images (1576 rows) at a time.
 FUSED_ROWS = 1600
 _EPOCHS = itertools.count()
+
+
+def _in_row_chunks(fn: Callable[..., torch.Tensor], x: torch.Tensor, tokens: int, *extra: Any) -> torch.Tensor:
+    """``fn(x, *extra)``, on chunks of ~:data:`FUSED_ROWS` token rows when the batch is larger.
+
+    Images are independent, so the results are the same; the CPU matmuls are fastest at
+    1.5k-3k rows, and a fixed chunk keeps the shapes few (the chunk and one remainder).
+    """
+    step = max(1, FUSED_ROWS // tokens)
+    if x.shape[0] <= step:
+        return fn(x, *extra)
+    return torch.cat([fn(x[i:i + step], *extra) for i in range(0, x.shape[0], step)], 0)
 
 
 def _plain_block(blk: nn.Module) -> bool:
@@ -196,10 +204,7 @@ class _InferenceBlocks(nn.Sequential):
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
         if not self._can_fuse(x):
             return super().forward(x)
-        step = max(1, FUSED_ROWS // x.shape[1])
-        if x.shape[0] > step:  # samples are independent: run the blocks on row chunks, same results
-            return torch.cat([self._fused(x[i:i + step]) for i in range(0, x.shape[0], step)], 0)
-        return self._fused(x)
+        return _in_row_chunks(self._fused, x, x.shape[1])
 
     def _fused(self, x: torch.Tensor) -> torch.Tensor:
         weight = self._packed_weight if x.dtype == torch.bfloat16 else _plain_weight
@@ -623,17 +628,12 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
             return out
 
     def _compiled_in_chunks(self, kind: str, x: torch.Tensor, *extra: Any) -> torch.Tensor:
-        """The compiled features; on CPU a large batch runs as chunks of ~FUSED_ROWS token rows.
-
-        The same rule as the eager fused blocks: the CPU matmuls are fastest at 1.5k-3k rows,
-        and a fixed chunk size keeps the compiled shapes few (the chunk and one remainder).
-        """
+        """The compiled features; on CPU a large batch runs in row chunks, as the eager fused blocks do."""
         fn = self._compiled["fn"]
-        tokens = 1 + (x.shape[-2] // self.patch_size) * (x.shape[-1] // self.patch_size)
-        step = max(1, FUSED_ROWS // tokens)
-        if x.device.type != "cpu" or x.shape[0] <= step:
+        if x.device.type != "cpu":
             return fn(kind, x, *extra)
-        return torch.cat([fn(kind, x[i:i + step], *extra) for i in range(0, x.shape[0], step)], 0)
+        tokens = 1 + (x.shape[-2] // self.patch_size) * (x.shape[-1] // self.patch_size)
+        return _in_row_chunks(lambda chunk, *e: fn(kind, chunk, *e), x, tokens, *extra)
 
     def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):  # type: ignore[override]
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
