@@ -22,7 +22,6 @@ everything. Runs unchanged on CUDA (``--device cuda``; fp16 is added there).
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import platform
 import statistics
@@ -37,8 +36,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # the independent explicit-attention reference
 
+from _common import at_least, at_most, goals_line, load_average, write_json  # noqa: E402
 from stp_hub import load_stp  # noqa: E402
-from stp_hub._atomic import atomic_write_bytes  # noqa: E402
 from stp_hub.transforms import Preprocessor  # noqa: E402
 
 GOALS = {"fp32_b32_roofline": 0.85, "bf16_b32_roofline": 0.60, "b1_vs_b32_per_image": 1.5,
@@ -68,13 +67,6 @@ def cpu_model() -> str:
     except OSError:
         pass
     return platform.processor() or platform.machine()
-
-
-def load_average() -> Optional[List[float]]:
-    try:
-        return [round(v, 2) for v in os.getloadavg()]
-    except OSError:
-        return None
 
 
 def machine_info(device: torch.device) -> Dict[str, Any]:
@@ -281,8 +273,7 @@ def report(out: Dict[str, Any]) -> str:
         lines.append(table([[o["op"], o["self_ms"], f"{100 * o['share']:.1f}%", o["calls"]] for o in p["top_ops"]],
                            ["op", "self ms", "share", "calls"]))
         lines.append("")
-    lines.append("Goals: " + "; ".join(f"{k} {'MET' if v['met'] else 'NOT MET'} ({v['value']:.3g} vs {v['goal']})"
-                                       for k, v in out["goals"].items()))
+    lines.append(goals_line(out["goals"]))
     return "\n".join(lines)
 
 
@@ -293,15 +284,13 @@ def evaluate_goals(out: Dict[str, Any]) -> Dict[str, Any]:
     for dt, key in (("fp32", "fp32_b32_roofline"), ("bf16", "bf16_b32_roofline")):
         if (dt, 32) in by:  # the goals are stated at batch 32
             v = by[(dt, 32)]["frac_roofline"]
-            goals[key] = {"value": v, "goal": f">= {GOALS[key]}", "met": v >= GOALS[key]}
+            goals[key] = at_least(v, GOALS[key])
     for dt in ("fp32", "bf16", "fp16"):
         if (dt, 1) in by and (dt, big) in by and big > 1:
             v = by[(dt, 1)]["b1_vs_b32"]
-            goals[f"{dt}_b1_vs_b{big}"] = {"value": v, "goal": f"<= {GOALS['b1_vs_b32_per_image']}",
-                                           "met": v <= GOALS["b1_vs_b32_per_image"]}
+            goals[f"{dt}_b1_vs_b{big}"] = at_most(v, GOALS["b1_vs_b32_per_image"])
     for p in out["preprocess"]:
-        goals[f"preprocess_{p['dtype']}_{p['input']}"] = {"value": p["share"], "goal": f"<= {GOALS['preprocess_share']}",
-                                                          "met": p["share"] <= GOALS["preprocess_share"]}
+        goals[f"preprocess_{p['dtype']}_{p['input']}"] = at_most(p["share"], GOALS["preprocess_share"])
     return goals
 
 
@@ -399,7 +388,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(text)
     out["report"] = text
     if args.json:
-        atomic_write_bytes(args.json, json.dumps(out, indent=1, default=str).encode())
+        write_json(args.json, out)
     return 0
 
 

@@ -35,6 +35,8 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
+from _common import at_most, goals_line, informational, load_average, write_json
+
 ROOT = Path(__file__).resolve().parents[1]
 REPO = "yangjiange/STP"
 GOALS = {"warm_s": 1.0, "peak_rss_x_weights": 1.5, "training_extra_mb": 1024}
@@ -120,24 +122,9 @@ def make_hf_cache(hf_home: Path, files: Dict[str, Path]) -> Path:
     return repo
 
 
-def at_most(value: float, limit: float, *, approx: bool = False) -> Dict[str, Any]:
-    return {"value": value, "goal": f"<= {'~' if approx else ''}{limit}", "met": value <= limit}
-
-
-def informational(value: float) -> Dict[str, Any]:
-    return {"value": value, "goal": "(informational)", "met": None}
-
-
 def median_of(runs: List[Dict[str, Any]]) -> Dict[str, Any]:
     keys = [k for k, v in runs[0].items() if isinstance(v, (int, float)) and not isinstance(v, bool)]
     return {k: statistics.median(r[k] for r in runs) for k in keys}
-
-
-def load_average() -> Optional[List[float]]:
-    try:
-        return [round(v, 2) for v in os.getloadavg()]
-    except OSError:
-        return None
 
 
 def import_profile(env: Dict[str, str], top: int = 12) -> List[Dict[str, Any]]:
@@ -271,9 +258,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     print(text)
     out["report"] = text
     if args.json:
-        from stp_hub._atomic import atomic_write_bytes
-
-        atomic_write_bytes(args.json, json.dumps(out, indent=1, default=str).encode())
+        write_json(args.json, out)
     return 0
 
 
@@ -298,9 +283,7 @@ def report(out: Dict[str, Any]) -> str:
     lines.append("(memory_* and training_* import stp_hub before the start mark, so their 'peak RSS above "
                  "start' is load memory only; the other rows include the imports. 'load' ends when load_stp returns; "
                  "the first forward adds activations and, in bf16, the linear weights re-laid out once for AMX.)")
-    lines.append("Goals: " + "; ".join(
-        f"{k} {('MET' if v['met'] else 'NOT MET') if v['met'] is not None else ''} ({v['value']:.3g} {v['goal']})"
-        for k, v in out["goals"].items()))
+    lines.append(goals_line(out["goals"]))
     if out.get("importtime_top"):
         lines += ["", "Slowest imports after torch (python -X importtime, cumulative):"]
         lines += [f"  {r['cumulative_ms']:8.0f} ms  {r['module']}" for r in out["importtime_top"]]

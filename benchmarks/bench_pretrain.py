@@ -27,7 +27,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
-import os
 import platform
 import statistics
 import sys
@@ -40,6 +39,7 @@ import torch
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
+from _common import load_average, write_json  # noqa: E402
 from stp_hub.pretrain.engine import configure_attention, resolve_arch  # noqa: E402
 from stp_hub.pretrain.model import STPPretrainModel  # noqa: E402
 from stp_hub.pretrain.optim import build_optimizer  # noqa: E402
@@ -161,7 +161,7 @@ def main(argv: List[str] = None) -> int:
     flops = {} if args.no_flops else forward_gflops(model, s)
     result: Dict[str, Any] = {
         "device": str(device), "cpu": platform.processor() or platform.machine(),
-        "threads": torch.get_num_threads(), "load_avg": os.getloadavg() if hasattr(os, "getloadavg") else None,
+        "threads": torch.get_num_threads(), "load_avg": load_average(),
         "torch": torch.__version__, "arch": args.arch, "input_size": s, "batch_size": n,
         "precision": args.precision, "repeats": args.repeats, "warmup": args.warmup, "clock": args.clock,
         "attention": "fused" if fused else "math",
@@ -186,7 +186,7 @@ def main(argv: List[str] = None) -> int:
           f"{result['paper_flop_ratio']}, goal <= {GOAL_RATIO}: {'met' if result['meets_goal'] else 'NOT met'})")
     line = json.dumps(result)
     if args.json:
-        Path(args.json).write_text(line + "\n")
+        write_json(args.json, result, indent=None)
     print(line)
     return 0
 
