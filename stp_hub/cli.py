@@ -25,6 +25,19 @@ class CLIError(Exception):
 
 
 # ---------------------------------------------------------------------------- helpers
+def checked_out_path(out: str, suffixes: Sequence[str], force: bool, *, also: Sequence[Path] = (),
+                     error: type = CLIError) -> Path:
+    """``--out`` checked before any work: an allowed suffix, and nothing there (with ``also``,
+    e.g. a sidecar file) unless ``--force``. Raises ``error`` with the fix in its message."""
+    path = Path(out)
+    if path.suffix.lower() not in suffixes:
+        raise error(f"--out must end in {', '.join(suffixes)}, got {path.name!r}")
+    existing = next((t for t in (path, *also) if t.exists()), None)
+    if existing is not None and not force:
+        raise error(f"{existing} already exists; pass --force to overwrite it")
+    return path
+
+
 def find_images(inputs: Sequence[str]) -> List[Path]:
     """Expand files, directories (recursively) and globs into a sorted, de-duplicated list.
 
@@ -124,13 +137,8 @@ def _load_kwargs(args: argparse.Namespace) -> Dict[str, Any]:
 
 
 def cmd_extract(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    if out.suffix.lower() not in OUT_FORMATS:
-        raise CLIError(f"--out must end in {', '.join(OUT_FORMATS)}, got {out.name!r}")
-    targets = [out] + ([_sidecar(out)] if out.suffix.lower() == ".npy" else [])
-    existing = [str(t) for t in targets if t.exists()]
-    if existing and not args.force:
-        raise CLIError(f"{existing[0]} already exists; pass --force to overwrite it")
+    sidecar = [_sidecar(Path(args.out))] if args.out.lower().endswith(".npy") else []
+    out = checked_out_path(args.out, OUT_FORMATS, args.force, also=sidecar)
     if args.batch_size < 1:
         raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
     files = find_images(args.inputs)
@@ -174,12 +182,8 @@ PICTURE_FORMATS = {".png": "PNG", ".jpg": "JPEG", ".jpeg": "JPEG"}
 
 
 def cmd_attention(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    fmt = PICTURE_FORMATS.get(out.suffix.lower())
-    if fmt is None:
-        raise CLIError(f"--out must end in {', '.join(PICTURE_FORMATS)}, got {out.name!r}")
-    if out.exists() and not args.force:
-        raise CLIError(f"{out} already exists; pass --force to overwrite it")
+    out = checked_out_path(args.out, tuple(PICTURE_FORMATS), args.force)
+    fmt = PICTURE_FORMATS[out.suffix.lower()]
     if not 0.0 <= args.alpha <= 1.0:
         raise CLIError(f"--alpha must be in [0, 1], got {args.alpha}")
     if not Path(args.image).is_file():
@@ -201,11 +205,7 @@ def cmd_attention(args: argparse.Namespace) -> int:
 
 
 def cmd_export_onnx(args: argparse.Namespace) -> int:
-    out = Path(args.out)
-    if out.suffix.lower() != ".onnx":
-        raise CLIError(f"--out must end in .onnx, got {out.name!r}")
-    if out.exists() and not args.force:
-        raise CLIError(f"{out} already exists; pass --force to overwrite it")
+    out = checked_out_path(args.out, (".onnx",), args.force)
     from .export import export_onnx  # torch and the exporter only now
 
     res = export_onnx(args.name, out, dynamic_batch=args.dynamic_batch, opset=args.opset,

@@ -15,10 +15,10 @@ import json
 import logging
 import os
 import sys
-from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 from .._atomic import atomic_write_bytes
+from ..cli import checked_out_path
 
 PROG = "stp-pretrain"
 
@@ -158,11 +158,7 @@ def cmd_visualize(args: argparse.Namespace) -> int:
     from .export import load_model_from_checkpoint
     from .visualize import render_prediction_grid
 
-    out = Path(args.out)
-    if out.suffix.lower() != ".png":
-        raise UsageError(f"--out must be a .png file, got {out.name!r}")
-    if out.exists() and not args.force:
-        raise UsageError(f"{out} already exists; pass --force to overwrite it")
+    out = checked_out_path(args.out, (".png",), args.force, error=UsageError)
     have_images = args.current is not None or args.future is not None
     if have_images == (args.video is not None):
         raise UsageError("give either --current IMG --future IMG, or --video PATH [--index I]")
