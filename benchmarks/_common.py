@@ -11,7 +11,7 @@ import json
 import os
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -53,3 +53,13 @@ def write_json(path: str, obj: Any, *, indent: Optional[int] = 1) -> None:
     from stp_hub._atomic import atomic_write_bytes
 
     atomic_write_bytes(path, (json.dumps(obj, indent=indent, default=str) + "\n").encode())
+
+
+def finish(out: Dict[str, Any], report: Callable[[Dict[str, Any]], str], json_path: Optional[str]) -> int:
+    """Print the report, keep it in ``out`` and write ``out`` as JSON if asked; the exit code."""
+    text = report(out)
+    print(text)
+    out["report"] = text
+    if json_path:
+        write_json(json_path, out)
+    return 0

@@ -36,7 +36,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))  # the independent explicit-attention reference
 
-from _common import at_least, at_most, goals_line, load_average, write_json  # noqa: E402
+from _common import at_least, at_most, finish, goals_line, load_average  # noqa: E402
 from stp_hub import load_stp  # noqa: E402
 from stp_hub.transforms import Preprocessor  # noqa: E402
 
@@ -384,12 +384,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             r["b1_vs_b32"] = r["ms_per_image"] / by[(r["dtype"], big)]["ms_per_image"]
     out["machine"]["load_average_end"] = load_average()
     out["goals"] = evaluate_goals(out)
-    text = report(out)
-    print(text)
-    out["report"] = text
-    if args.json:
-        write_json(args.json, out)
-    return 0
+    return finish(out, report, args.json)
 
 
 if __name__ == "__main__":

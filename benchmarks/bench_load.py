@@ -35,7 +35,7 @@ import time
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
-from _common import at_most, goals_line, informational, load_average, write_json
+from _common import at_most, finish, goals_line, informational, load_average
 
 ROOT = Path(__file__).resolve().parents[1]
 REPO = "yangjiange/STP"
@@ -254,12 +254,7 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         extra = max(out["training_first"]["peak_extra_mb"], out["training_warm"]["peak_extra_mb"])
         goals["training_extra_mb"] = at_most(extra, GOALS["training_extra_mb"], approx=True)
     out["goals"] = goals
-    text = report(out)
-    print(text)
-    out["report"] = text
-    if args.json:
-        write_json(args.json, out)
-    return 0
+    return finish(out, report, args.json)
 
 
 def report(out: Dict[str, Any]) -> str:
