@@ -40,7 +40,7 @@ def sample_photos():
     return [data.astronaut(), data.coffee(), data.chelsea()]
 
 
-_PEAK_DISK_GIB = 3.5  # measured 2026-12-14: the full run's test files peak at 3.2 GiB
+_PEAK_DISK_GIB = 4.0  # measured 2026-12-14: the full run's test files peak at 3.2-3.5 GiB
 
 
 def _free_disk_gib(config) -> tuple:
