@@ -56,7 +56,7 @@ def pytest_report_header(config):
 
     tmp, free = _free_disk_gib(config)
     return [f"torch {torch.__version__}, threads {torch.get_num_threads()}, cpus {os.cpu_count()}",
-            f"free disk under {tmp}: {free:.1f} GiB (the full run peaks at ~{_PEAK_DISK_GIB} GiB)"]
+            f"free disk under {tmp}: {free:.1f} GiB (the full run needs ~{_PEAK_DISK_GIB} GiB)"]
 
 
 def pytest_sessionstart(session):
