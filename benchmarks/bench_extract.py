@@ -34,7 +34,6 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))  # the independent explicit-attention reference
 
 from _common import at_least, at_most, finish, goals_line, load_average  # noqa: E402
 from stp_hub import load_stp  # noqa: E402
@@ -170,7 +169,7 @@ def bench_extract(enc: Any, images: torch.Tensor, batch: int, roof: Roofline, fl
 
 def bench_reference(sd: Dict[str, torch.Tensor], x: torch.Tensor, roof: Roofline, flop_img: float,
                     repeats: int, device: torch.device) -> Dict[str, Any]:
-    from _reference import reference_cls
+    from tests.kit.reference import reference_cls
 
     with torch.inference_mode():
         reference_cls(sd, x[:1], num_heads=12)  # warm-up

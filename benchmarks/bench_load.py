@@ -1,6 +1,6 @@
 """Warm-load time and memory of ``load_stp("vit-b16")``, each figure from a fresh subprocess.
 
-Random weights in the exact published layout (``tests/_published.py`` writers) are put in a
+Random weights in the exact published layout (``tests/kit/published.py`` writers) are put in a
 temporary Hugging Face cache (``models--yangjiange--STP``, blob named by its sha256 as the hub's
 LFS ETag, ``refs/main``) and loaded with ``HF_HUB_OFFLINE=1``, plus as plain local files:
 
@@ -181,8 +181,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     ap.add_argument("--json", default=None, help="also write all figures to this JSON file")
     args = ap.parse_args(argv)
 
-    sys.path[:0] = [str(ROOT), str(ROOT / "tests")]
-    from _published import random_state_dict, write_encoder_pth, write_training_checkpoint
+    sys.path[:0] = [str(ROOT)]
+    from tests.kit.published import random_state_dict, write_encoder_pth, write_training_checkpoint
 
     tmp = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="stp_bench_load_"))
     tmp.mkdir(parents=True, exist_ok=True)

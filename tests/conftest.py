@@ -8,9 +8,7 @@ from pathlib import Path
 
 import pytest
 
-sys.path.insert(0, str(Path(__file__).parent))
-
-from _published import ContainersOnDemand, random_state_dict  # noqa: E402
+from tests.kit.published import ContainersOnDemand, random_state_dict
 
 
 @pytest.fixture(autouse=True)

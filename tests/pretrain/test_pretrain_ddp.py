@@ -1,0 +1,135 @@
+"""Multi-process pre-training: 2 CPU processes (gloo, torchrun) train, save, resume, and match one process.
+
+The engine derives every sample's masks from its position in the epoch's global order, so 2
+processes with batch B see the same global batches and masks as 1 process with batch 2B;
+their gradients (DDP-averaged) and loss trajectories must then agree.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+
+from stp_hub.pretrain.checkpointing import load_checkpoint
+from stp_hub.pretrain.engine import Trainer, TrainConfig, train
+from tests.kit.util import write_demo_episodes
+
+SIZE = 64
+
+GRAD_SCRIPT = r'''
+import json, os, sys
+import torch
+from stp_hub.pretrain.engine import Trainer, TrainConfig
+
+cfg = TrainConfig.from_dict(json.loads(sys.argv[1]))
+tr = Trainer(cfg).setup()
+it = iter(tr.loader)
+micro = [next(it) for _ in range(cfg.accum_iter)]
+tr.accumulate(micro, epoch=0, step_in_epoch=0)
+if tr.dist.is_main:
+    torch.save({n: p.grad.detach().clone() for n, p in tr.model.named_parameters()}, sys.argv[2])
+tr.close()
+'''
+
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Path:
+    return write_demo_episodes(tmp_path_factory.mktemp("demos"), 12, size=SIZE, seed=200)
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def torchrun(args, timeout=300) -> subprocess.CompletedProcess:
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+    for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
+        env.pop(k, None)
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
+           "--master_port", str(free_port()), *args]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
+    assert res.returncode == 0, f"torchrun failed ({res.returncode}):\n{res.stderr[-4000:]}"
+    return res
+
+
+def cfg_dict(demos: Path, out: Path, **kw) -> dict:
+    base = dict(data=str(demos), out=str(out), arch="tiny", input_size=SIZE, epochs=4, warmup_epochs=1, lr=2e-3,
+                num_workers=0, save_every=1000, log_every=1, interval=4, sampling="fixed", progress=False,
+                precision="fp32", tensorboard=False, device="cpu", seed=1)
+    base.update(kw)
+    return base
+
+
+def test_ddp_gradients_match_single_process_for_the_same_global_batch(demos, tmp_path):
+    """2 processes x batch 1 x accumulation 2 (the no_sync path) == 1 process x batch 4, to 1e-5."""
+    script = tmp_path / "grads.py"
+    script.write_text(GRAD_SCRIPT)
+    ddp_cfg = cfg_dict(demos, tmp_path / "ddp", batch_size=1, accum_iter=2)
+    torchrun([str(script), json.dumps(ddp_cfg), str(tmp_path / "ddp_grads.pt")])
+    g_ddp = torch.load(tmp_path / "ddp_grads.pt", weights_only=True)
+
+    single = Trainer(TrainConfig.from_dict(cfg_dict(demos, tmp_path / "one", batch_size=4, accum_iter=1))).setup()
+    try:
+        assert single.dist.world_size == 1
+        single.accumulate([next(iter(single.loader))], epoch=0, step_in_epoch=0)
+        g_one = {n: p.grad for n, p in single.model.named_parameters()}
+    finally:
+        single.close()
+    assert set(g_ddp) == set(g_one)
+    assert any(g.abs().max() > 0 for g in g_one.values())
+    for n in g_one:
+        torch.testing.assert_close(g_ddp[n], g_one[n], rtol=1e-4, atol=1e-5, msg=n)
+
+
+def test_torchrun_two_processes_train_save_resume_and_match_one_process(demos, tmp_path):
+    run = tmp_path / "ddp_run"
+    common = ["--arch", "tiny", "--input-size", str(SIZE), "--batch-size", "2", "--epochs", "4",
+              "--warmup-epochs", "1", "--lr", "2e-3", "--interval", "4", "--sampling", "fixed", "--num-workers", "0",
+              "--precision", "fp32", "--no-progress", "--log-every", "1", "--save-every", "2", "--device", "cpu",
+              "--seed", "1"]
+    torchrun(["-m", "stp_hub.pretrain", "train", "--data", str(demos), "--out", str(run), "--max-steps", "4", *common])
+    ck = load_checkpoint(run / "last.pth")
+    st = ck["stp_pretrain"]
+    assert st["step"] == 4 and st["world_size"] == 2 and len(st["rng"]) == 2  # RNG state of each rank
+    assert st["effective_batch"] == 4 and st["steps_per_epoch"] == 3
+    assert (st["epoch"], st["step_in_epoch"]) == (1, 1)  # saved mid-epoch
+    res = torchrun(["-m", "stp_hub.pretrain", "train", "--resume", str(run), "--max-steps", "7", "--no-progress"])
+    assert "resumed from" in res.stderr and res.stderr.count("training tiny") == 1  # rank 0 alone logs
+    recs = [json.loads(x) for x in (run / "log.jsonl").read_text().splitlines()]
+    ddp = {r["step"]: r["loss"] for r in recs if "event" not in r}
+    assert sorted(ddp) == list(range(1, 8))
+    assert [r["epoch"] for r in recs if r.get("event") == "epoch_end"] == [0, 1]
+
+    one = train(TrainConfig.from_dict(cfg_dict(demos, tmp_path / "one", batch_size=4, max_steps=7)))
+    single = {h["step"]: h["loss"] for h in one["history"]}
+    for s in range(1, 8):
+        assert ddp[s] == pytest.approx(single[s], abs=1e-5), s
+    w_ddp = load_checkpoint(run / "last.pth")["model"]
+    w_one = load_checkpoint(tmp_path / "one" / "last.pth")["model"]
+    for k in w_one:
+        a, b = without_key_bias(k, w_ddp[k]), without_key_bias(k, w_one[k])
+        torch.testing.assert_close(a, b, rtol=0, atol=1e-6, msg=k)
+
+
+def without_key_bias(name: str, t: torch.Tensor) -> torch.Tensor:
+    """Drop the attention *key* biases: softmax is invariant to them, so their true gradient is 0 and
+    AdamW's g / sqrt(v) turns float round-off (~1e-10, which differs with the reduction order) into
+    lr-sized steps of random sign. Every other tensor must agree."""
+    if name.endswith("qkv.bias"):
+        d = t.shape[0] // 3
+        return torch.cat([t[:d], t[2 * d:]])
+    if name.endswith("cross_attn.kv.bias"):
+        return t[t.shape[0] // 2:]
+    return t

@@ -1,0 +1,513 @@
+"""STP pre-training model: parity with the explicit reference, FLOPs, published layout, loading.
+
+The reference (``tests/kit/reference.py``) and the checkpoint builders (``tests/kit/published.py``)
+are written from the spec without importing stp_hub. Tiny architectures keep most tests
+fast; ViT-B/16 appears only where the claim is about the real size (parity once, FLOPs,
+the 434-key layout).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import textwrap
+import warnings
+from pathlib import Path
+
+import pytest
+import torch
+from torch.nn.attention import SDPBackend, sdpa_kernel
+from torch.utils.flop_counter import FlopCounterMode
+
+from tests.kit.published import (TINY, VITB, encoder_keys, load_spec, random_state_dict, sincos_table,
+                        write_bare_state_dict, write_encoder_pth, write_full_pth, write_safetensors,
+                        write_training_checkpoint)
+from tests.kit.reference import masked_mse as ref_masked_mse
+from tests.kit.reference import patchify as ref_patchify
+from tests.kit.reference import random_masking as ref_random_masking
+from tests.kit.reference import reference_pretrain_forward
+from tests.kit.reference import unpatchify as ref_unpatchify
+
+from stp_hub.errors import CheckpointError, NoPretrainedWeightsError, UnknownModelError
+from stp_hub.layout import full_layout
+from stp_hub.pretrain.masking import masked_mse, patchify, pixel_target, random_masking, unpatchify
+from stp_hub.pretrain.model import (STPOutput, STPPretrainModel, joint_self_layout, load_pretrain_model)
+from stp_hub.registry import ArchConfig, DecoderConfig
+
+TESTS_DIR = Path(__file__).resolve().parent
+TINY_ARCH = ArchConfig(embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"])
+TINY_DEC = DecoderConfig(embed_dim=TINY["dec_dim"], depth=TINY["dec_depth"], num_heads=TINY["dec_heads"])
+LOSS_RTOL = 1e-4
+
+
+def sharpened(sd):
+    """A copy whose prediction heads are 8x larger, so predictions are O(1) and the loss
+    depends on them strongly (random 0.02-std heads give near-zero predictions)."""
+    sd = dict(sd)
+    for k in ("decoder_pred_1.weight", "decoder_pred_2.weight"):
+        sd[k] = sd[k] * 8.0
+    return sd
+
+
+def tiny_model(sd=None, **kw) -> STPPretrainModel:
+    m = STPPretrainModel(TINY_ARCH, TINY_DEC, **kw)
+    if sd is not None:
+        m.load_published_state_dict(sd)
+    return m
+
+
+def frames(n, h, w, seed):
+    g = torch.Generator().manual_seed(seed)
+    cur, fut = torch.randn(n, 3, h, w, generator=g), torch.randn(n, 3, h, w, generator=g)
+    length = (h // 16) * (w // 16)
+    return cur, fut, torch.rand(n, length, generator=g), torch.rand(n, length, generator=g)
+
+
+def rel(a: torch.Tensor, b: torch.Tensor) -> float:
+    return ((a.double() - b.double()).abs().max() / b.double().abs().max().clamp_min(1e-12)).item()
+
+
+def assert_matches_reference(model, sd, cur, fut, nc, nf, *, heads, dec_heads, **ref_kw):
+    model.eval()
+    with torch.no_grad():
+        out = model(cur, fut, noise_current=nc, noise_future=nf)
+    ref = reference_pretrain_forward(sd, cur, fut, nc, nf, num_heads=heads, dec_heads=dec_heads, **ref_kw)
+    for k in ("loss", "loss_current", "loss_future"):
+        assert rel(getattr(out, k), ref[k]) <= LOSS_RTOL, (k, getattr(out, k).item(), ref[k].item())
+    for k in ("mask_current", "mask_future"):
+        assert torch.equal(getattr(out, k), ref[k].float()), k
+    for k in ("pred_current", "pred_future"):
+        assert getattr(out, k).shape == ref[k].shape
+        assert rel(getattr(out, k), ref[k]) <= 1e-4, (k, rel(getattr(out, k), ref[k]))
+    return out, ref
+
+
+# ---------------------------------------------------------------------------- fixtures
+@pytest.fixture(scope="module")
+def tiny_sd():
+    return sharpened(random_state_dict("full", 0, **TINY))
+
+
+@pytest.fixture(scope="module")
+def vitb():
+    """ViT-B/16 + 512/8 decoders loaded with one random 434-tensor state dict (built once)."""
+    sd = sharpened(random_state_dict("full", 3, **VITB))
+    model = STPPretrainModel().eval()
+    model.load_published_state_dict(sd)
+    return model, sd
+
+
+# ---------------------------------------------------------------------------- 1. parity
+def test_parity_vitb_224_masks_keep_49_and_9(vitb):
+    model, sd = vitb
+    cur, fut, nc, nf = frames(2, 224, 224, seed=11)
+    out, _ = assert_matches_reference(model, sd, cur, fut, nc, nf, heads=12, dec_heads=16)
+    assert out.pred_current.shape == (2, 196, 768)
+    assert ((out.mask_current == 0).sum(1) == 49).all() and ((out.mask_future == 0).sum(1) == 9).all()
+
+
+@pytest.mark.parametrize("size", [(224, 224), (160, 224), (240, 176)])
+def test_parity_tiny_any_grid(tiny_sd, size):
+    cur, fut, nc, nf = frames(2, *size, seed=5)
+    out, _ = assert_matches_reference(tiny_model(tiny_sd), tiny_sd, cur, fut, nc, nf, heads=4, dec_heads=4)
+    length = (size[0] // 16) * (size[1] // 16)
+    assert out.pred_future.shape == (2, length, 768)
+    assert ((out.mask_current == 0).sum(1) == int(length * 0.25)).all()
+    assert ((out.mask_future == 0).sum(1) == int(length * (1 - 0.95))).all()
+
+
+def test_parity_other_ratios_and_no_norm_pix(tiny_sd):
+    cur, fut, nc, nf = frames(1, 224, 224, seed=8)
+    model = tiny_model(tiny_sd, mask_ratio_current=0.6, mask_ratio_future=0.9, norm_pix_loss=False)
+    assert_matches_reference(model, tiny_sd, cur, fut, nc, nf, heads=4, dec_heads=4,
+                             mask_ratio_current=0.6, mask_ratio_future=0.9, norm_pix_loss=False)
+
+
+def test_loss_weights_combine_the_two_losses(tiny_sd):
+    cur, fut, nc, nf = frames(2, 224, 224, seed=2)
+    model = tiny_model(tiny_sd, loss_weights=(0.5, 2.0)).eval()
+    out = model(cur, fut, noise_current=nc, noise_future=nf)
+    ref = reference_pretrain_forward(tiny_sd, cur, fut, nc, nf, num_heads=4, dec_heads=4)
+    expected = 0.5 * ref["loss_current"] + 2.0 * ref["loss_future"]
+    assert rel(out.loss, expected) <= LOSS_RTOL
+
+
+def test_forward_mae_is_the_spatial_branch(tiny_sd):
+    cur, fut, nc, nf = frames(2, 224, 224, seed=4)
+    model = tiny_model(tiny_sd).eval()
+    out = model.forward_mae(cur, noise=nc)
+    ref = reference_pretrain_forward(tiny_sd, cur, fut, nc, nf, num_heads=4, dec_heads=4)
+    assert isinstance(out, STPOutput)
+    assert out.loss_future is None and out.pred_future is None and out.mask_future is None
+    assert rel(out.loss, ref["loss_current"]) <= LOSS_RTOL and torch.equal(out.loss, out.loss_current)
+    assert rel(out.pred_current, ref["pred_current"]) <= 1e-4
+
+
+# ---------------------------------------------------------------------------- 2. FLOPs
+def test_flops_match_the_paper(vitb):
+    """34.53 GFLOPs (STP) and 19.56 (MAE-only) per pair, 224^2, batch 1, 2 x MAC.
+
+    The math SDPA backend is forced so the counter sees the attention matmuls: on CPU
+    the fused kernel (``_scaled_dot_product_flash_attention_for_cpu``) has no FLOP formula
+    registered and would be counted as 0, while the paper's numbers include attention.
+    """
+    model, _ = vitb
+    cur, fut, nc, nf = frames(1, 224, 224, seed=0)
+    with torch.no_grad(), sdpa_kernel(SDPBackend.MATH):
+        with FlopCounterMode(display=False) as fc:
+            model(cur, fut, noise_current=nc, noise_future=nf)
+        with FlopCounterMode(display=False) as fc_mae:
+            model.forward_mae(cur, noise=nc)
+    stp, mae = fc.get_total_flops() / 1e9, fc_mae.get_total_flops() / 1e9
+    assert abs(stp - 34.53) / 34.53 <= 0.01, stp
+    assert abs(mae - 19.56) / 19.56 <= 0.01, mae
+
+
+# ---------------------------------------------------------------------------- 3. layout
+def test_published_state_dict_is_the_spec_layout_key_for_key(vitb):
+    model, sd = vitb
+    spec = load_spec()
+    layout = spec["layouts"]["full"]
+    psd = model.published_state_dict()
+    assert len(psd) == 434 == spec["counts"]["full"]["tensors"]
+    assert list(psd) == list(layout)  # same keys, same order
+    assert all(list(psd[k].shape) == layout[k] for k in layout)
+    assert {k: list(v) for k, v in full_layout(ArchConfig(), DecoderConfig()).items()} == layout
+    assert sum(v.numel() for v in psd.values()) == spec["counts"]["full"]["parameters"]
+    assert all(torch.equal(psd[k], sd[k]) for k in sd)  # loaded exactly
+    enc = model.published_state_dict(encoder_only=True)
+    assert list(enc) == list(spec["layouts"]["encoder"])
+    # every module tensor is in the layout and vice versa (nothing hidden, nothing extra)
+    assert {model._module_key(k) for k in layout} == set(model.state_dict())
+
+
+def test_round_trip_is_exact(tiny_sd):
+    a = tiny_model(tiny_sd)
+    b = tiny_model()
+    b.load_published_state_dict(a.published_state_dict())
+    pa, pb = a.published_state_dict(), b.published_state_dict()
+    assert list(pa) == list(pb) == list(tiny_sd)
+    assert all(torch.equal(pa[k], pb[k]) and torch.equal(pa[k], tiny_sd[k]) for k in pa)
+
+
+def test_wrapper_prefixes_are_dropped(tiny_sd):
+    m = tiny_model()
+    m.load_published_state_dict({"module." + k: v for k, v in tiny_sd.items()})
+    assert torch.equal(m.decoder_blocks_2[1].cross_attn.kv.weight, tiny_sd["decoder_blocks_2.1.cross_attn.kv.weight"])
+
+
+def test_encoder_only_layout_gives_a_clear_error(tiny_sd):
+    with pytest.raises(CheckpointError, match=r"only the encoder.*decoders are missing.*init_encoder"):
+        tiny_model().load_published_state_dict(encoder_keys(tiny_sd))
+
+
+def test_bad_layouts_name_the_offending_keys(tiny_sd):
+    m = tiny_model()
+    bad = dict(tiny_sd)
+    bad["decoder_pred_2.weight"] = torch.zeros(768, 16)
+    with pytest.raises(CheckpointError, match=r"mis-shaped: decoder_pred_2\.weight \(expected \[768, 32\], "
+                                              r"found \[768, 16\]\)"):
+        m.load_published_state_dict(bad)
+    missing = {k: v for k, v in tiny_sd.items() if k != "decoder_blocks_2.1.cross_attn.kv.bias"}
+    with pytest.raises(CheckpointError, match=r"1 missing: decoder_blocks_2\.1\.cross_attn\.kv\.bias") as err:
+        m.load_published_state_dict(missing)
+    assert "look like" not in str(err.value)  # same architecture: no misleading arch hint
+    with pytest.raises(CheckpointError, match=r"1 unexpected: decoder_extra\.weight"):
+        m.load_published_state_dict({**tiny_sd, "decoder_extra.weight": torch.zeros(3)})
+    with pytest.raises(CheckpointError, match=r"decoder_pos_embed.*not STP's fixed 2-D sin-cos"):
+        m.load_published_state_dict({**tiny_sd, "decoder_pos_embed": torch.randn(1, 197, 32)})
+    # a ViT-B file into a tiny model: the hint names the file's architecture
+    with pytest.raises(CheckpointError, match=r"embed_dim=64, depth=2.*pass arch=ArchConfig"):
+        STPPretrainModel(ArchConfig(embed_dim=128, depth=2, num_heads=4), TINY_DEC).load_published_state_dict(tiny_sd)
+
+
+def test_non_strict_load_reports_missing_but_never_accepts_bad_shapes(tiny_sd):
+    m = tiny_model()
+    before = m.decoder_norm.weight.detach().clone()
+    partial_sd = {k: v for k, v in tiny_sd.items() if not k.startswith("decoder_norm.")}
+    missing, unexpected = m.load_published_state_dict(partial_sd, strict=False)
+    assert missing == ["decoder_norm.weight", "decoder_norm.bias"] and unexpected == []
+    assert torch.equal(m.decoder_norm.weight, before)
+    assert torch.equal(m.decoder_pred_1.weight, tiny_sd["decoder_pred_1.weight"])
+    with pytest.raises(CheckpointError, match="mis-shaped"):
+        m.load_published_state_dict({**partial_sd, "mask_token": torch.zeros(1, 1, 8)}, strict=False)
+
+
+# ---------------------------------------------------------------------------- 4. random init
+def test_random_init_is_mae_style():
+    m = STPPretrainModel(ArchConfig(embed_dim=768, depth=1, num_heads=12), DecoderConfig(depth=1))
+    for name, mod in m.named_modules():
+        if isinstance(mod, torch.nn.LayerNorm):
+            assert torch.equal(mod.weight, torch.ones_like(mod.weight)) and not mod.bias.any(), name
+        if isinstance(mod, torch.nn.Linear):
+            fan_out, fan_in = mod.weight.shape
+            bound = math.sqrt(6.0 / (fan_in + fan_out))
+            assert mod.weight.abs().max() <= bound and mod.weight.std() > 0.5 * bound / math.sqrt(3), name
+            assert not mod.bias.any(), name
+    w = m.encoder.patch_embed.proj.weight
+    assert w.abs().max() <= math.sqrt(6.0 / (768 + 768)) and w.std() > 0.02
+    for t in (m.encoder.cls_token, m.mask_token):
+        assert 0.012 < t.std().item() < 0.028
+    assert torch.equal(m.encoder.pos_embed[0], torch.from_numpy(sincos_table(14, 14, 768)))
+    assert torch.equal(m.decoder_pos_embed[0], torch.from_numpy(sincos_table(14, 14, 512)))
+    names = {n for n, _ in m.named_parameters()}
+    assert "decoder_pos_embed" not in names and "encoder.pos_embed" not in names  # fixed, not trained
+    assert all(p.requires_grad for p in m.parameters())
+
+
+def test_masks_follow_the_noise():
+    m = tiny_model().eval()
+    cur, fut, nc, nf = frames(3, 224, 224, seed=1)
+    a = m(cur, fut, noise_current=nc, noise_future=nf)
+    b = m(cur, fut, noise_current=nc.clone(), noise_future=nf.clone())
+    assert torch.equal(a.mask_current, b.mask_current) and torch.equal(a.loss, b.loss)
+    kept = torch.zeros_like(nc)
+    kept.scatter_(1, torch.argsort(nc, dim=1)[:, :49], 1.0)  # the 49 smallest noise values are kept
+    assert torch.equal(a.mask_current, 1.0 - kept)
+    kept_f = torch.zeros_like(nf)
+    kept_f.scatter_(1, torch.argsort(nf, dim=1)[:, :9], 1.0)
+    assert torch.equal(a.mask_future, 1.0 - kept_f)
+    torch.manual_seed(0)
+    c = m(cur, fut)
+    d = m(cur, fut)
+    assert not torch.equal(c.mask_current, d.mask_current)
+    assert ((c.mask_current == 0).sum(1) == 49).all() and ((d.mask_future == 0).sum(1) == 9).all()
+
+
+def test_loss_is_finite_and_gradients_reach_encoder_and_both_decoders():
+    m = tiny_model().train()
+    cur, fut, nc, nf = frames(2, 224, 224, seed=3)
+    out = m(cur, fut, noise_current=nc, noise_future=nf)
+    assert torch.isfinite(out.loss) and out.loss.item() > 0
+    out.loss.backward()
+    for n, p in m.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), n
+    nonzero = lambda p: p.grad.abs().sum().item() > 0  # noqa: E731
+    for p in (m.encoder.cls_token, m.encoder.patch_embed.proj.weight, m.encoder.blocks[0].attn.qkv.weight,
+              m.decoder_embed_1.weight, m.decoder_blocks_1[1].mlp.fc2.weight, m.decoder_pred_1.weight,
+              m.decoder_embed_2.weight, m.decoder_blocks_2[0].cross_attn.kv.weight,
+              m.decoder_blocks_2[1].context_norm.weight, m.decoder_pred_2.weight, m.mask_token):
+        assert nonzero(p)
+    m.zero_grad()
+    m.forward_mae(cur, noise=nc).loss.backward()
+    assert m.decoder_pred_2.weight.grad is None or not m.decoder_pred_2.weight.grad.any()
+    assert nonzero(m.decoder_pred_1.weight) and nonzero(m.encoder.blocks[1].mlp.fc1.weight)
+
+
+def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_sd):
+    cur, fut, nc, nf = frames(2, 224, 224, seed=6)
+    grads = []
+    for flag in (False, True):
+        m = tiny_model(tiny_sd).set_grad_checkpointing(flag)
+        out = m(cur, fut, noise_current=nc, noise_future=nf)
+        out.loss.backward()
+        grads.append((out.loss.detach(), {n: p.grad.clone() for n, p in m.named_parameters()}))
+    assert torch.allclose(grads[0][0], grads[1][0], rtol=1e-6)
+    assert all(torch.allclose(grads[0][1][n], grads[1][1][n], rtol=1e-4, atol=1e-7) for n in grads[0][1])
+
+
+def test_no_weight_decay_names_and_param_groups():
+    m = tiny_model()
+    skip = m.no_weight_decay_names()
+    assert {"encoder.cls_token", "mask_token", "encoder.norm.weight", "decoder_norm.bias",
+            "decoder_blocks_2.0.context_norm.weight", "encoder.patch_embed.proj.bias"} <= skip
+    assert not {"encoder.patch_embed.proj.weight", "decoder_blocks_2.0.cross_attn.kv.weight",
+                "decoder_pred_1.weight"} & skip
+    groups = m.param_groups(0.05)
+    assert [g["weight_decay"] for g in groups] == [0.05, 0.0]
+    ids = [id(p) for g in groups for p in g["params"]]
+    assert sorted(ids) == sorted(id(p) for p in m.parameters())
+    assert len(groups[1]["params"]) == len(skip)
+
+
+def test_joint_self_ablation_runs_and_has_its_own_layout(tiny_sd):
+    m = tiny_model(temporal_decoder="joint-self").train()
+    cur, fut, nc, nf = frames(2, 160, 224, seed=9)
+    out = m(cur, fut, noise_current=nc, noise_future=nf)
+    assert out.pred_future.shape == (2, 140, 768) and torch.isfinite(out.loss)
+    out.loss.backward()
+    assert m.decoder_blocks_2[0].attn.qkv.weight.grad.abs().sum() > 0
+    psd = m.published_state_dict()
+    assert {k: tuple(v.shape) for k, v in psd.items()} == joint_self_layout(TINY_ARCH, TINY_DEC)
+    assert "decoder_blocks_2.0.attn.qkv.weight" in psd and not any("cross_attn" in k for k in psd)
+    with pytest.raises(CheckpointError, match=r"joint-self.*cannot load.*init_encoder"):
+        m.load_published_state_dict(tiny_sd)
+    again = tiny_model(temporal_decoder="joint-self")
+    again.load_published_state_dict(psd)  # its own layout round-trips
+    assert all(torch.equal(again.published_state_dict()[k], v) for k, v in psd.items())
+
+
+def test_bf16_autocast_keeps_the_loss_in_float32(tiny_sd):
+    m = tiny_model(tiny_sd)
+    cur, fut, nc, nf = frames(2, 224, 224, seed=10)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = m(cur, fut, noise_current=nc, noise_future=nf)
+    assert out.loss.dtype == torch.float32 and torch.isfinite(out.loss)
+    ref = m(cur, fut, noise_current=nc, noise_future=nf).loss
+    assert abs(out.loss.item() - ref.item()) / ref.item() < 0.05
+    half = tiny_model(tiny_sd).to(torch.bfloat16)  # a bf16 model keeps the exact fp32 tables
+    psd = half.published_state_dict()
+    assert psd["decoder_blocks_1.0.attn.qkv.weight"].dtype == torch.bfloat16
+    assert torch.equal(psd["decoder_pos_embed"], tiny_sd["decoder_pos_embed"])
+    assert torch.equal(psd["pos_embed"], tiny_sd["pos_embed"])
+    assert torch.isfinite(half(cur, fut, noise_current=nc, noise_future=nf).loss)
+
+
+def test_bad_inputs_are_rejected_clearly():
+    m = tiny_model()
+    cur, fut, nc, nf = frames(1, 224, 224, seed=0)
+    with pytest.raises(ValueError, match="multiple of the patch size"):
+        m(cur[..., :200], fut[..., :200])
+    with pytest.raises(ValueError, match="same shape"):
+        m(cur, fut[..., :208, :208])
+    with pytest.raises(ValueError, match=r"noise must have shape \(N, L\) = \(1, 196\)"):
+        m(cur, fut, noise_current=nc[:, :100])
+    with pytest.raises(ValueError, match="mask ratio must be in"):
+        STPPretrainModel(TINY_ARCH, TINY_DEC, mask_ratio_future=1.0)
+    with pytest.raises(ValueError, match="temporal_decoder must be one of"):
+        STPPretrainModel(TINY_ARCH, TINY_DEC, temporal_decoder="cross")
+
+
+# ---------------------------------------------------------------------------- masking.py
+def test_pure_functions_match_the_reference():
+    g = torch.Generator().manual_seed(0)
+    imgs = torch.randn(2, 3, 160, 224, generator=g)
+    x = patchify(imgs, 16)
+    assert torch.equal(x, ref_patchify(imgs, 16))
+    assert torch.equal(unpatchify(x, 16, 10, 14), imgs)
+    assert torch.equal(ref_unpatchify(x, (10, 14), 16), imgs)
+    tokens, noise = torch.randn(2, 140, 8, generator=g), torch.rand(2, 140, generator=g)
+    for a, b in zip(random_masking(tokens, 0.75, noise), ref_random_masking(tokens, 0.75, noise)):
+        assert torch.equal(a, b.to(a.dtype))
+    pred = torch.randn(2, 140, 768, generator=g)
+    mask = random_masking(tokens, 0.75, noise)[1]
+    for norm_pix in (True, False):
+        ours = masked_mse(pred, imgs, mask, 16, norm_pix)
+        assert rel(ours, ref_masked_mse(pred, imgs, mask, patch=16, norm_pix_loss=norm_pix)) <= 1e-6
+    t = patchify(imgs, 16)
+    manual = (t - t.mean(-1, keepdim=True)) / (t.var(-1, keepdim=True, unbiased=True) + 1e-6).sqrt()
+    assert torch.allclose(pixel_target(imgs, 16, True), manual)
+
+
+# ---------------------------------------------------------------------------- 5. load_pretrain_model
+def test_load_from_full_pth_and_training_checkpoint(tmp_path, tiny_sd):
+    for writer, container in ((write_full_pth, "full"), (write_training_checkpoint, "training"),
+                              (write_safetensors, "safetensors"), (write_bare_state_dict, "state_dict")):
+        path = writer(tmp_path / f"{container}.bin", tiny_sd)
+        m = load_pretrain_model(path, arch=TINY_ARCH, decoder=TINY_DEC, mask_ratio_future=0.9)
+        psd = m.published_state_dict()
+        assert list(psd) == list(tiny_sd) and all(torch.equal(psd[k], tiny_sd[k]) for k in psd), container
+        assert m.source_info["container"] == container and m.mask_ratio_future == 0.9
+
+
+def test_load_errors_are_clear(tmp_path, tiny_sd):
+    enc = write_encoder_pth(tmp_path / "stp_vitb_encoder.pth", tiny_sd)
+    with pytest.raises(CheckpointError, match=r"holds only the encoder.*decoders are missing.*init_encoder="):
+        load_pretrain_model(enc, arch=TINY_ARCH, decoder=TINY_DEC)
+    full = write_full_pth(tmp_path / "stp_vitb.pth", tiny_sd)
+    with pytest.raises(CheckpointError, match=r"mis-shaped.*embed_dim=64, depth=2.*decoders with embed_dim=32"):
+        load_pretrain_model(full, arch=ArchConfig(embed_dim=96, depth=2, num_heads=4), decoder=TINY_DEC)
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_pretrain_model(tmp_path / "nope.pth")
+    with pytest.raises(UnknownModelError, match="vit-b16"):
+        load_pretrain_model("vit-b61")
+    with pytest.raises(NoPretrainedWeightsError, match="init_encoder"):
+        load_pretrain_model("vit-s16")
+    with pytest.raises(ValueError, match="not both"):
+        load_pretrain_model(full, init_encoder=full)
+    with pytest.raises(TypeError, match="unknown options"):
+        load_pretrain_model(None, arch=TINY_ARCH, mask_ratio=0.5)
+    with pytest.raises(CheckpointError, match="joint-self"):
+        load_pretrain_model(full, arch=TINY_ARCH, decoder=TINY_DEC, temporal_decoder="joint-self")
+
+
+def test_random_init_with_overrides():
+    m = load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC, mask_ratio_current=0.5,
+                            loss_weights=(1.0, 0.5), norm_pix_loss=False, temporal_decoder="joint-self")
+    assert (m.mask_ratio_current, m.loss_weights, m.norm_pix_loss, m.temporal_decoder) == (
+        0.5, (1.0, 0.5), False, "joint-self")
+    assert m.decoder_config == TINY_DEC and m.arch == TINY_ARCH and m.source_info["source"] is None
+
+
+def _mae_checkpoint(enc_sd):
+    """ImageNet-MAE's container: encoder keys plus MAE's *single* decoder (other names, shapes)."""
+    model = dict(enc_sd)
+    model.update({"mask_token": torch.randn(1, 1, 24), "decoder_pos_embed": torch.randn(1, 197, 24),
+                  "decoder_embed.weight": torch.randn(24, 64), "decoder_embed.bias": torch.randn(24),
+                  "decoder_blocks.0.norm1.weight": torch.randn(24), "decoder_norm.weight": torch.randn(24),
+                  "decoder_pred.weight": torch.randn(768, 24), "decoder_pred.bias": torch.randn(768)})
+    return model
+
+
+def test_init_encoder_from_an_mae_checkpoint(tmp_path, tiny_sd):
+    enc_sd = encoder_keys(random_state_dict("full", 7, **TINY))
+    path = tmp_path / "mae_pretrain_vit_tiny.pth"
+    torch.save({"model": _mae_checkpoint(enc_sd), "epoch": 799}, path)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # an exact sin-cos pos_embed: nothing to warn about
+        m = load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC, init_encoder=path)
+    psd = m.published_state_dict()
+    assert all(torch.equal(psd[k], v) for k, v in enc_sd.items())
+    fresh = tiny_model()
+    assert not m.decoder_embed_1.bias.any() and m.mask_token.shape == (1, 1, 32)  # MAE's decoder ignored
+    assert torch.equal(m.decoder_pos_embed, fresh.decoder_pos_embed)
+    assert m.source_info["init_encoder"] == str(path)
+    # a full STP file works as an encoder source too (hybrid from STP's own encoder)
+    full = write_full_pth(tmp_path / "stp_vitb.pth", tiny_sd)
+    m2 = load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC, init_encoder=full)
+    assert torch.equal(m2.encoder.blocks[1].mlp.fc2.weight, tiny_sd["blocks.1.mlp.fc2.weight"])
+    assert not torch.equal(m2.decoder_pred_2.weight, tiny_sd["decoder_pred_2.weight"])
+
+
+def test_init_encoder_from_timm_layout_regenerates_the_table(tmp_path):
+    from timm.models.vision_transformer import VisionTransformer
+
+    timm_vit = VisionTransformer(embed_dim=64, depth=2, num_heads=4, num_classes=0)  # learned pos_embed
+    sd = {k: v.detach().clone() for k, v in timm_vit.state_dict().items()}
+    with pytest.warns(UserWarning, match="not the fixed 2-D sin-cos table"):
+        m = load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC, init_encoder=sd)
+    assert torch.equal(m.encoder.blocks[0].attn.qkv.weight, sd["blocks.0.attn.qkv.weight"])
+    assert torch.equal(m.encoder.pos_embed[0], torch.from_numpy(sincos_table(14, 14, 64)))
+    no_pos = {k: v for k, v in sd.items() if k != "pos_embed"}
+    no_pos["head.weight"] = torch.zeros(10, 64)  # a classifier head is ignored
+    path = write_safetensors(tmp_path / "model.safetensors", no_pos)
+    with pytest.warns(UserWarning, match="no pos_embed"):
+        m = load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC, init_encoder=path)
+    assert torch.equal(m.encoder.norm.weight, sd["norm.weight"])
+    with pytest.raises(CheckpointError, match=r"unexpected: extra\.weight"):
+        load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC,
+                            init_encoder={**no_pos, "extra.weight": torch.zeros(1)})
+    with pytest.raises(CheckpointError, match=r"mis-shaped.*pass arch="):
+        load_pretrain_model(None, arch=ArchConfig(embed_dim=32, depth=2, num_heads=4), decoder=TINY_DEC,
+                            init_encoder=no_pos)
+
+
+def test_registry_name_fetches_the_full_file_from_the_hub(tmp_path, tiny_sd):
+    """A registry name downloads only ``stp_vitb.pth`` (the file with decoders)."""
+    from tests.kit.hubserver import STP_REPO, FakeHub, run_hf_client
+
+    enc = write_encoder_pth(tmp_path / "stp_vitb_encoder.pth", tiny_sd)
+    full = write_full_pth(tmp_path / "stp_vitb.pth", tiny_sd)
+    out = tmp_path / "loaded.pt"
+    code = textwrap.dedent(f"""
+        import json, torch
+        from stp_hub.registry import (ArchConfig, DecoderConfig, HubSource, ModelVariant, register_variant,
+                                      ENCODER_FILE, FULL_FILE, PUBLISHED_REPO_ID)
+        register_variant(ModelVariant(name="tiny-test", arch=ArchConfig(embed_dim=64, depth=2, num_heads=4),
+                                      decoder=DecoderConfig(embed_dim=32, depth=2, num_heads=4),
+                                      source=HubSource(PUBLISHED_REPO_ID, (ENCODER_FILE, FULL_FILE))))
+        from stp_hub.pretrain.model import load_pretrain_model
+        m = load_pretrain_model("tiny-test")
+        torch.save(m.published_state_dict(), {str(out)!r})
+        print(json.dumps(m.source_info))
+    """)
+    with FakeHub({STP_REPO: {"stp_vitb_encoder.pth": enc, "stp_vitb.pth": full}}) as hub:
+        res = run_hf_client(code, hub, tmp_path / "hf_home", extra_env={"STP_HUB_CACHE": str(tmp_path / "stp")})
+        assert res.returncode == 0, res.stderr[-3000:]
+        paths = {p for _, p in hub.requests}
+    assert any(p.endswith("/stp_vitb.pth") for p in paths)
+    assert not any("encoder" in p for p in paths)
+    info = json.loads(res.stdout.strip().splitlines()[-1])
+    assert info["source"].endswith("stp_vitb.pth") and info["container"] == "full"
+    loaded = torch.load(out, weights_only=True)
+    assert list(loaded) == list(tiny_sd) and all(torch.equal(loaded[k], tiny_sd[k]) for k in loaded)
