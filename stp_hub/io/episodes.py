@@ -1,0 +1,444 @@
+"""The one episode contract: what a demonstration (or a recorded rollout) looks like on disk.
+
+Shared by the feature cache (:class:`~stp_hub.adapters.FeatureCache`), the post-pre-training
+dataset (:class:`~stp_hub.pretrain.data.DemoEpisodeDataset`), behaviour cloning (through the
+cache) and the evaluation recorder, so an episode written by one is read the same by all.
+
+An episode is one of
+
+* an ``.npz`` file with the keys below;
+* an ``.npy`` file: the images only, ``(T, H, W, 3)`` uint8;
+* a folder of image files (one view, frames sorted naturally) with optional ``actions.npy``
+  and ``proprio.npy`` inside.
+
+Keys of an ``.npz`` episode (``T`` = number of steps):
+
+* ``images``: ``(T, H, W, 3)`` uint8 RGB, one view; several views are several keys named by
+  the reader's ``image_keys`` (e.g. ``images_top``, ``images_wrist``), all with ``T`` frames;
+* ``actions``: ``(T, A)`` float, finite (a ``(T,)`` array is read as ``(T, 1)``);
+* ``proprio``: ``(T, P)`` float, finite (``(T,)`` read as ``(T, 1)``);
+* ``rewards``: ``(T,)`` float, finite (optional);
+* ``success``: ``(T,)`` bool (optional);
+* ``meta``: a 0-d string array holding a JSON object (optional), e.g.
+  ``{"task": "door-open", "seed": 3}``.
+
+Any other key is an error that names it and the known keys; non-finite actions, proprio or
+rewards are an error naming the file and key; a corrupt or non-array file is an
+:class:`EpisodeError` naming the path, never numpy's or zipfile's own error.
+
+Kept for this release with a ``DeprecationWarning`` (the contract above is what to write):
+float images in ``[0, 1]`` (read by :func:`read_episode` as they are); and, in the per-frame
+reader :class:`EpisodeFrames`, channels-first ``(T, 3, H, W)`` images and ``.npz`` files whose
+images are not under ``images`` but under ``frames``/``obs`` or the file's only array.
+"""
+
+from __future__ import annotations
+
+import difflib
+import json
+import os
+import warnings
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .._atomic import atomic_path
+from ..errors import STPHubError
+from .images import image_files, read_image
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+__all__ = ["IMAGE_KEY", "OPTIONAL_KEYS", "EPISODE_SUFFIXES", "FOLDER_ARRAYS", "EpisodeError", "Episode",
+           "read_episode", "write_episode", "EpisodeFrames", "check_keys"]
+
+#: The image key of a one-view episode.
+IMAGE_KEY = "images"
+#: The non-image keys an ``.npz`` episode may hold.
+OPTIONAL_KEYS: Tuple[str, ...] = ("actions", "proprio", "rewards", "success", "meta")
+#: Arrays an image-folder episode may hold next to its frames (as ``NAME.npy``).
+FOLDER_ARRAYS: Tuple[str, ...] = ("actions", "proprio")
+#: File endings of array episodes.
+EPISODE_SUFFIXES: Tuple[str, ...] = (".npz", ".npy")
+_LEGACY_IMAGE_KEYS = ("frames", "obs")
+_CONTRACT = "see 'Episode format' in the README (stp_hub.io.episodes)"
+
+
+class EpisodeError(STPHubError, ValueError):
+    """An episode that breaks the episode contract, or a file that is not a readable episode."""
+
+
+class EpisodeNotFoundError(STPHubError, FileNotFoundError):
+    """No episode file or folder at the given path."""
+
+
+def _deprecated(msg: str) -> None:
+    warnings.warn(f"{msg}; this is deprecated and stops working in a later release ({_CONTRACT}).",
+                  DeprecationWarning, stacklevel=3)
+
+
+def check_keys(names: Sequence[str], image_keys: Sequence[str], where: str,
+               optional: Sequence[str] = OPTIONAL_KEYS) -> None:
+    """Raise :class:`EpisodeError` for a key the contract does not know (with a did-you-mean)."""
+    known = list(image_keys) + list(optional)
+    for name in names:
+        if name in known:
+            continue
+        close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
+        hint = f"did you mean {close[0]!r}? " if close else ""
+        view = " or name it in image_keys=(...) if it is a camera view" if image_keys else ""
+        raise EpisodeError(f"{where}: unknown key {name!r}; {hint}the known keys are {known}. Rename or "
+                           f"drop it{view} ({_CONTRACT}).")
+
+
+@dataclass
+class Episode:
+    """One episode in memory: per-view images ``(T, H, W, 3)`` plus optional per-step arrays.
+
+    ``images[v]`` is the view named ``image_keys[v]``. Build one and :func:`write_episode` it;
+    :func:`read_episode` gives the checked, normalised form (float32 actions/proprio/rewards).
+    """
+
+    images: List[np.ndarray]
+    actions: Optional[np.ndarray] = None
+    proprio: Optional[np.ndarray] = None
+    rewards: Optional[np.ndarray] = None
+    success: Optional[np.ndarray] = None
+    meta: Dict[str, Any] = field(default_factory=dict)
+    image_keys: Tuple[str, ...] = (IMAGE_KEY,)
+
+    @property
+    def length(self) -> int:
+        return int(self.images[0].shape[0])
+
+    def arrays(self) -> Dict[str, np.ndarray]:
+        """The ``.npz`` keys and arrays this episode is written as."""
+        out = dict(zip(self.image_keys, self.images))
+        for k in ("actions", "proprio", "rewards", "success"):
+            v = getattr(self, k)
+            if v is not None:
+                out[k] = v
+        if self.meta:
+            out["meta"] = np.array(json.dumps(self.meta, sort_keys=True))
+        return out
+
+
+# ---------------------------------------------------------------------------- checks
+def _check_frames(a: np.ndarray, where: str, *, allow_float: bool) -> np.ndarray:
+    if a.ndim != 4 or a.shape[-1] != 3:
+        hint = (" (this looks channels-first: store x.transpose(0, 2, 3, 1))"
+                if a.ndim == 4 and a.shape[1] == 3 else "")
+        raise EpisodeError(f"{where}: images must be (T, H, W, 3) RGB, got shape {a.shape}{hint}")
+    if a.shape[0] == 0:
+        raise EpisodeError(f"{where}: the episode has no frames")
+    if a.dtype == np.uint8:
+        return a
+    if allow_float and np.issubdtype(a.dtype, np.floating):
+        _deprecated(f"{where}: float images (dtype {a.dtype}); the contract is uint8, e.g. "
+                    "(x * 255).round().astype(np.uint8)")
+        return a
+    raise EpisodeError(f"{where}: images must be uint8 (0-255), got dtype {a.dtype}; convert floats in "
+                       "[0, 1] with (x * 255).round().astype(np.uint8)")
+
+
+def _check_steps(a: Any, name: str, length: int, where: str) -> np.ndarray:
+    """``actions``/``proprio`` as finite float32 ``(T, D)``; ``rewards`` as ``(T,)``; ``success`` bool."""
+    a = np.asarray(a)
+    if name == "success":
+        if a.shape != (length,) or a.dtype != np.bool_:
+            raise EpisodeError(f"{where}: success must be a ({length},) bool array, got {a.dtype} {a.shape}; "
+                               "store np.asarray(x, dtype=bool)")
+        return a
+    if name in FOLDER_ARRAYS and a.ndim == 1:
+        a = a[:, None]
+    ndim, want = (1, "(T,)") if name == "rewards" else (2, f"(T, {name[0].upper()})")
+    if a.ndim != ndim:
+        raise EpisodeError(f"{where}: {name} must have shape {want}, got {a.shape}")
+    if a.shape[0] != length:
+        raise EpisodeError(f"{where}: {name} has {a.shape[0]} rows but the episode has {length} frames")
+    if not np.issubdtype(a.dtype, np.number) or np.issubdtype(a.dtype, np.complexfloating):
+        raise EpisodeError(f"{where}: {name} must be numeric, got dtype {a.dtype}")
+    bad = ~np.isfinite(a.reshape(length, -1)).all(axis=1) if a.size else np.zeros(0, bool)
+    if bad.any():
+        steps = np.flatnonzero(bad)
+        raise EpisodeError(f"{where}: {name} holds non-finite values (NaN or inf) at step(s) "
+                           f"{steps[:5].tolist()}{' ...' if steps.size > 5 else ''}; episodes must be finite")
+    return a.astype(np.float32)
+
+
+def _check_meta(a: Any, where: str) -> Dict[str, Any]:
+    a = np.asarray(a)
+    if a.ndim != 0 or a.dtype.kind != "U":
+        raise EpisodeError(f"{where}: meta must be a 0-d string array holding JSON, got {a.dtype} {a.shape}; "
+                           "store np.array(json.dumps({...}))")
+    try:
+        meta = json.loads(str(a.item()))
+    except ValueError as e:
+        raise EpisodeError(f"{where}: meta is not valid JSON ({e})") from None
+    if not isinstance(meta, dict):
+        raise EpisodeError(f"{where}: meta must hold a JSON object, got {type(meta).__name__}")
+    return meta
+
+
+def _assemble(where: str, views: Sequence[np.ndarray], image_keys: Sequence[str], extra: Mapping[str, Any],
+              *, allow_float: bool) -> Episode:
+    arrays = [_check_frames(np.asarray(v), f"{where}[{k}]" if len(image_keys) > 1 or k != IMAGE_KEY else where,
+                            allow_float=allow_float) for k, v in zip(image_keys, views)]
+    lengths = {a.shape[0] for a in arrays}
+    if len(lengths) > 1:
+        raise EpisodeError(f"{where}: views have different numbers of frames {sorted(lengths)}")
+    t = arrays[0].shape[0]
+    steps = {k: _check_steps(extra[k], k, t, where) for k in ("actions", "proprio", "rewards", "success")
+             if extra.get(k) is not None}
+    meta = _check_meta(extra["meta"], where) if "meta" in extra else {}
+    return Episode(arrays, meta=meta, image_keys=tuple(image_keys), **steps)
+
+
+def _image_keys(image_keys: Sequence[str]) -> Tuple[str, ...]:
+    if isinstance(image_keys, str) or not image_keys:
+        raise ValueError(f"image_keys must be a non-empty sequence of names, got {image_keys!r}")
+    bad = [k for k in image_keys if k in OPTIONAL_KEYS]
+    if bad:
+        raise ValueError(f"image_keys may not name the non-image key {bad[0]!r}")
+    return tuple(image_keys)
+
+
+# ---------------------------------------------------------------------------- whole episodes
+def read_episode(path: PathLike, image_keys: Sequence[str] = (IMAGE_KEY,)) -> Episode:
+    """Load and check one whole episode (``.npz``, ``.npy`` or image folder).
+
+    ``image_keys`` names the ``.npz`` image arrays, one per camera view. Raises
+    :class:`EpisodeError` (a ``ValueError``) naming the path for anything the contract rejects.
+    """
+    path = Path(path)
+    where = str(path)
+    keys = _image_keys(image_keys)
+    if path.is_dir():
+        if len(keys) != 1:
+            raise EpisodeError(f"{where}: an image folder holds one view, but image_keys={list(keys)}; "
+                               "store multi-view episodes as .npz files with one key per view")
+        files = image_files(path)
+        if not files:
+            from .images import IMAGE_EXTENSIONS
+
+            raise EpisodeError(f"{where}: no image files ({', '.join(IMAGE_EXTENSIONS)})")
+        frames = [read_image(f) for f in files]
+        sizes = {f.shape for f in frames}
+        if len(sizes) > 1:
+            raise EpisodeError(f"{where}: frames have different sizes {sorted(sizes)}; resize them to one size")
+        arrays = sorted(p.stem for p in path.iterdir() if p.is_file() and p.suffix.lower() == ".npy")
+        check_keys([f"{a}.npy" for a in arrays if a not in FOLDER_ARRAYS], (), where,
+                   optional=[f"{a}.npy" for a in FOLDER_ARRAYS])
+        extra = {k: _load_npy(path / f"{k}.npy") for k in FOLDER_ARRAYS if (path / f"{k}.npy").is_file()}
+        return _assemble(where, [np.stack(frames)], keys, extra, allow_float=True)
+    suffix = path.suffix.lower()
+    if suffix in EPISODE_SUFFIXES and not path.is_file():
+        raise EpisodeNotFoundError(f"no episode at {where}")
+    if suffix == ".npy":
+        if len(keys) != 1:
+            raise EpisodeError(f"{where}: a .npy file holds one view, but image_keys={list(keys)}")
+        return _assemble(where, [_load_npy(path)], keys, {}, allow_float=True)
+    if suffix == ".npz":
+        try:
+            with np.load(path, allow_pickle=False) as z:
+                names = list(z.files)
+                missing = [k for k in keys if k not in names]
+                if missing:
+                    raise EpisodeError(f"{where}: no array named {missing[0]!r} (has {sorted(names)}); "
+                                       "pass image_keys=(...) naming the image arrays")
+                check_keys(names, keys, where)
+                views = [z[k] for k in keys]
+                extra = {k: z[k] for k in OPTIONAL_KEYS if k in names}
+        except EpisodeError:
+            raise
+        except (OSError, ValueError, EOFError, KeyError, zipfile.BadZipFile) as e:
+            raise EpisodeError(f"{where}: not a readable .npz episode ({type(e).__name__}: {e})") from None
+        return _assemble(where, views, keys, extra, allow_float=True)
+    if not path.exists():
+        raise EpisodeNotFoundError(f"no episode at {where}")
+    raise EpisodeError(f"{where}: unsupported episode format; use .npz, .npy or a folder of images")
+
+
+def _load_npy(path: Path) -> np.ndarray:
+    try:
+        return np.load(path, allow_pickle=False)
+    except FileNotFoundError:
+        raise EpisodeNotFoundError(f"no episode file at {path}") from None
+    except (OSError, ValueError, EOFError) as e:
+        raise EpisodeError(f"{path}: not a readable .npy array ({e}); episodes hold plain numeric arrays, "
+                           "never Python objects") from None
+
+
+def write_episode(path: PathLike, episode: Episode, *, compress: bool = False, overwrite: bool = False) -> Path:
+    """Check ``episode`` against the contract and write it as one ``.npz`` file, atomically.
+
+    The file appears complete or not at all (temp file + rename, with the permissions the
+    umask gives a new file). An existing file is kept unless ``overwrite=True``. Uncompressed
+    by default, so :class:`EpisodeFrames` reads single frames without inflating the archive.
+    """
+    path = Path(path)
+    if path.suffix.lower() != ".npz":
+        raise EpisodeError(f"{path}: episodes are written as .npz files; name it {path.stem}.npz")
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it")
+    keys = _image_keys(episode.image_keys)
+    if len(keys) != len(episode.images):
+        raise EpisodeError(f"{path}: {len(episode.images)} image view(s) but image_keys={list(keys)}")
+    extra: Dict[str, Any] = {k: getattr(episode, k) for k in ("actions", "proprio", "rewards", "success")}
+    if episode.meta:
+        try:
+            extra["meta"] = np.array(json.dumps(episode.meta, sort_keys=True))
+        except TypeError as e:
+            raise EpisodeError(f"{path}: meta must be JSON-serialisable ({e})") from None
+    checked = _assemble(str(path), episode.images, keys, extra, allow_float=False)
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:  # a file object: numpy would append ".npz" to the temp name
+            (np.savez_compressed if compress else np.savez)(fh, **checked.arrays())
+    return path
+
+
+# ---------------------------------------------------------------------------- single frames
+def _npy_header(fh: Any) -> Tuple[Tuple[int, ...], bool, np.dtype, int]:
+    version = np.lib.format.read_magic(fh)
+    if version == (1, 0):
+        shape, fortran, dtype = np.lib.format.read_array_header_1_0(fh)
+    else:
+        shape, fortran, dtype = np.lib.format.read_array_header_2_0(fh)
+    return tuple(shape), bool(fortran), np.dtype(dtype), fh.tell()
+
+
+def _frame_layout(shape: Tuple[int, ...], dtype: np.dtype, where: str) -> bool:
+    """Validate a frame array's header; True when it is (deprecated) channels-first (T, 3, H, W)."""
+    if dtype.hasobject:
+        raise EpisodeError(f"{where}: holds Python objects; episodes must be plain uint8 arrays.")
+    if len(shape) != 4 or (shape[-1] != 3 and shape[1] != 3):
+        raise EpisodeError(f"{where}: expected an episode of shape (T, H, W, 3), got {shape}.")
+    if dtype != np.uint8:
+        raise EpisodeError(f"{where}: expected uint8 frames, got {dtype}; convert with "
+                           "(x * 255).round().astype(np.uint8) if they are floats in [0, 1].")
+    return shape[-1] != 3
+
+
+class EpisodeFrames:
+    """Single frames of one view of an ``.npy``/``.npz`` episode, read without loading the rest.
+
+    ``.npy`` files are memory-mapped; in an ``.npz`` only the member's header and the asked-for
+    frames are read (a compressed member is still inflated up to the frame). ``key`` names the
+    image array; by default it is ``images`` (deprecated fall-backs: ``frames``, ``obs``, or a
+    file's only array). Picklable and holds no open file, so DataLoader workers can share it.
+    """
+
+    def __init__(self, path: PathLike, key: Optional[str] = None) -> None:
+        self.path = os.fspath(path)
+        self.key = key
+        self._length: Optional[int] = None
+
+    def __repr__(self) -> str:
+        return f"EpisodeFrames({self.path!r}, key={self.key!r})"
+
+    @property
+    def is_npy(self) -> bool:
+        return self.path.lower().endswith(".npy")
+
+    def _member(self, zf: zipfile.ZipFile, check: bool) -> str:
+        names = [n[:-4] for n in zf.namelist() if n.endswith(".npy")]
+        if self.key is not None:
+            if self.key not in names:
+                raise EpisodeError(f"{self.path}: has no array {self.key!r}; it holds {names}.")
+            key = self.key
+        elif IMAGE_KEY in names:
+            key = IMAGE_KEY
+        else:
+            image_like = [n for n in names if n not in OPTIONAL_KEYS]
+            legacy = [k for k in _LEGACY_IMAGE_KEYS if k in image_like]
+            if len(image_like) == 1 or legacy:
+                key = image_like[0] if len(image_like) == 1 else legacy[0]
+                if check:
+                    _deprecated(f"{self.path}: images read from the array {key!r}; the contract's key is "
+                                f"'{IMAGE_KEY}' (or pass key=)")
+            else:
+                raise EpisodeError(f"{self.path}: holds several arrays {names} and none is named "
+                                   f"'{IMAGE_KEY}'; pass key= to say which one holds the frames.")
+        if check:  # other members: known keys, or other camera views (4-D arrays)
+            for n in names:
+                if n != key and n not in OPTIONAL_KEYS:
+                    with zf.open(n + ".npy") as fh:
+                        shape = _npy_header(fh)[0]
+                    if len(shape) != 4:
+                        check_keys([n], (key,), self.path)
+        return key + ".npy"
+
+    def _open_npy(self) -> np.ndarray:
+        try:
+            arr = np.load(self.path, mmap_mode="r", allow_pickle=False)
+        except FileNotFoundError:
+            raise EpisodeNotFoundError(f"{self.path}: episode file is missing.") from None
+        except (ValueError, OSError, EOFError) as exc:
+            raise EpisodeError(f"{self.path}: cannot load as a .npy array: {exc}") from None
+        _frame_layout(arr.shape, arr.dtype, self.path)
+        return arr
+
+    def _with_npz(self, fn: Any, check: bool = False) -> Any:
+        try:
+            with zipfile.ZipFile(self.path) as zf:
+                member = self._member(zf, check)
+                with zf.open(member) as fh:
+                    shape, fortran, dtype, offset = _npy_header(fh)
+                    _frame_layout(shape, dtype, self.path)
+                    return fn(fh, shape, fortran, dtype, offset)
+        except FileNotFoundError:
+            raise EpisodeNotFoundError(f"{self.path}: episode file is missing.") from None
+        except EpisodeError:
+            raise
+        except (zipfile.BadZipFile, ValueError, EOFError, KeyError, OSError) as exc:
+            raise EpisodeError(f"{self.path}: cannot read as a .npz archive: {exc}") from None
+
+    def __len__(self) -> int:
+        """Number of frames (headers only; the first call also checks the file's keys)."""
+        if self._length is None:
+            if self.is_npy:
+                arr = self._open_npy()
+                chw = _frame_layout(arr.shape, arr.dtype, self.path)
+                n = int(arr.shape[0])
+            else:
+                n, chw = self._with_npz(lambda fh, shape, fortran, dtype, off: (int(shape[0]), shape[-1] != 3),
+                                        check=True)
+            if chw:
+                _deprecated(f"{self.path}: channels-first (T, 3, H, W) frames; the contract is (T, H, W, 3)")
+            self._length = n
+        return self._length
+
+    def read(self, indices: Sequence[int]) -> List[np.ndarray]:
+        """Frames ``indices`` as uint8 ``(H, W, 3)`` arrays (``IndexError`` when out of range)."""
+        idx = [int(n) for n in indices]
+        if self.is_npy:
+            arr = self._open_npy()
+            for n in idx:
+                if not 0 <= n < arr.shape[0]:
+                    raise IndexError(f"{self.path}: frame {n} out of range for {arr.shape[0]} frames.")
+            frames = [np.array(arr[n]) for n in idx]  # copies just these frames off the map
+            chw = _frame_layout(arr.shape, arr.dtype, self.path)
+        else:
+            def grab(fh: Any, shape: Tuple[int, ...], fortran: bool, dtype: np.dtype,
+                     offset: int) -> Tuple[List[np.ndarray], bool]:
+                if fortran:
+                    raise EpisodeError(f"{self.path}: Fortran-ordered arrays are not supported; save with "
+                                       "np.ascontiguousarray.")
+                per = int(np.prod(shape[1:])) * dtype.itemsize
+                got: Dict[int, np.ndarray] = {}
+                for n in sorted(set(idx)):  # ascending: a compressed member is read forward once
+                    if not 0 <= n < shape[0]:
+                        raise IndexError(f"{self.path}: frame {n} out of range for {shape[0]} frames.")
+                    fh.seek(offset + n * per)
+                    buf = fh.read(per)
+                    if len(buf) != per:
+                        raise EpisodeError(f"{self.path}: truncated at frame {n}.")
+                    got[n] = np.frombuffer(buf, dtype=dtype).reshape(shape[1:]).copy()
+                return [got[n] for n in idx], shape[-1] != 3
+
+            frames, chw = self._with_npz(grab)
+        if chw:
+            frames = [np.ascontiguousarray(f.transpose(1, 2, 0)) for f in frames]
+        return frames
