@@ -4,10 +4,10 @@ With a frozen encoder, BC only ever needs each demonstration frame's [CLS] featu
 CortexBench embeds the demos once and trains the policy head on the embeddings. A
 :class:`FeatureCache` does that on disk, so the (slow) encoder pass survives across runs:
 
-* episodes are ``.npz`` files (``images`` ``(T, H, W, 3)`` uint8, optional ``actions``
-  ``(T, A)`` and ``proprio`` ``(T, P)``; several views as several image keys), ``.npy`` files
-  (images only), or image folders (one per episode, frames sorted naturally, optional
-  ``actions.npy`` / ``proprio.npy`` inside);
+* episodes follow the one episode contract (:mod:`stp_hub.io.episodes`, README "Episode
+  format"): ``.npz`` files (``images`` ``(T, H, W, 3)`` uint8, optional ``actions`` ``(T, A)``
+  and ``proprio`` ``(T, P)``; several views as several image keys), ``.npy`` files (images
+  only), or image folders (optional ``actions.npy`` / ``proprio.npy`` inside);
 * features go to one safetensors file per episode (``(T, V, D)`` float32 plus the episode's
   actions and proprio, and in its metadata the cache key and the input's fingerprint), each
   written atomically, plus a ``manifest.json`` index; an interrupted build (even a killed one)
@@ -38,37 +38,22 @@ from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import torch
 from torch import nn
-from torch.utils.data import Dataset
 
 from .._atomic import atomic_write_bytes, remove_stale_temp_files
-from ..errors import STPHubError
+from ..io.episodes import EPISODE_SUFFIXES, FOLDER_ARRAYS, Episode, read_episode
+from ..io.images import IMAGE_EXTENSIONS, image_files, natural_key
+from .feature_dataset import MANIFEST_NAME, DemoFeatureDataset, StaleCacheError, _read_entry, _read_manifest
 
 logger = logging.getLogger(__name__)
 
 PathLike = Union[str, "os.PathLike[str]"]
 FORMAT_VERSION = 1
-MANIFEST_NAME = "manifest.json"
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".webp", ".tif", ".tiff")
-ARRAY_SUFFIXES = (".npz", ".npy")
-_FOLDER_ARRAYS = ("actions", "proprio")
+IMAGE_SUFFIXES = IMAGE_EXTENSIONS  # the one list (stp_hub.io.images); old name kept
+ARRAY_SUFFIXES = EPISODE_SUFFIXES
+_FOLDER_ARRAYS = FOLDER_ARRAYS
 #: The manifest is rewritten at most this often while building (and always at the end or on
 #: an interruption); episode files carry their own metadata, so even a killed build resumes.
 MANIFEST_INTERVAL_S = 2.0
-
-
-class StaleCacheError(STPHubError, ValueError):
-    """The cache on disk was built from other weights, data config or input files."""
-
-
-# ---------------------------------------------------------------------------- helpers
-def natural_key(name: str) -> List[Any]:
-    """Sort key that puts ``frame2`` before ``frame10``."""
-    return [int(t) if t.isdigit() else t.lower() for t in re.split(r"(\d+)", name)]
-
-
-def _image_files(folder: Path) -> List[Path]:
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES]
-    return sorted(files, key=lambda p: natural_key(p.name))
 
 
 def find_episodes(root: PathLike) -> List[Path]:
@@ -77,9 +62,9 @@ def find_episodes(root: PathLike) -> List[Path]:
     if not root.is_dir():
         raise FileNotFoundError(f"no episode folder at {root}")
     found = [p for p in root.iterdir()
-             if (p.is_file() and p.suffix.lower() in ARRAY_SUFFIXES) or (p.is_dir() and _image_files(p))]
+             if (p.is_file() and p.suffix.lower() in ARRAY_SUFFIXES) or (p.is_dir() and image_files(p))]
     if not found:
-        if _image_files(root):
+        if image_files(root):
             raise ValueError(f"{root} holds image files directly: it looks like one episode, not a folder of "
                              f"episodes; pass it as a list, e.g. cache.build([{str(root)!r}])")
         raise ValueError(f"no episodes in {root}: expected .npz/.npy files or folders of images")
@@ -116,86 +101,6 @@ def input_fingerprint(path: Path, mode: str = "stat") -> Dict[str, Any]:
         stamp = sha256_file(f) if mode == "content" else f"{st.st_size}:{st.st_mtime_ns}"
         h.update(f"{f.name}|{stamp}\n".encode())
     return {"mode": mode, "files": len(files), "bytes": total, "digest": h.hexdigest()}
-
-
-@dataclass
-class Episode:
-    """One demonstration as arrays: per-view images ``(T, H, W, 3)``, optional actions/proprio."""
-
-    images: List[np.ndarray]
-    actions: Optional[np.ndarray] = None
-    proprio: Optional[np.ndarray] = None
-
-    @property
-    def length(self) -> int:
-        return int(self.images[0].shape[0])
-
-
-def _as_2d(a: np.ndarray, name: str, length: int, where: str) -> np.ndarray:
-    a = np.asarray(a)
-    if a.ndim == 1:
-        a = a[:, None]
-    if a.ndim != 2:
-        raise ValueError(f"{where}: {name} must have shape (T, {name[0].upper()}), got {a.shape}")
-    if a.shape[0] != length:
-        raise ValueError(f"{where}: {name} has {a.shape[0]} rows but the episode has {length} frames")
-    if not np.issubdtype(a.dtype, np.number):
-        raise ValueError(f"{where}: {name} must be numeric, got dtype {a.dtype}")
-    return a.astype(np.float32)
-
-
-def _check_frames(a: np.ndarray, where: str) -> np.ndarray:
-    if a.ndim != 4 or a.shape[-1] != 3:
-        raise ValueError(f"{where}: images must be (T, H, W, 3) RGB, got shape {a.shape}")
-    if a.shape[0] == 0:
-        raise ValueError(f"{where}: the episode has no frames")
-    if a.dtype != np.uint8 and not np.issubdtype(a.dtype, np.floating):
-        raise ValueError(f"{where}: images must be uint8 (0-255) or float in [0, 1], got dtype {a.dtype}")
-    return a
-
-
-def read_episode(path: PathLike, image_keys: Sequence[str] = ("images",)) -> Episode:
-    """Load one episode from an ``.npz``/``.npy`` file or an image folder."""
-    path = Path(path)
-    where = str(path)
-    if path.is_dir():
-        if len(image_keys) != 1:
-            raise ValueError(f"{where}: an image folder holds one view, but image_keys={list(image_keys)}; "
-                             "store multi-view episodes as .npz files with one key per view")
-        from ..transforms import load_image
-
-        files = _image_files(path)
-        if not files:
-            raise ValueError(f"{where}: no image files ({', '.join(IMAGE_SUFFIXES)})")
-        frames = [np.asarray(load_image(f)) for f in files]
-        sizes = {f.shape for f in frames}
-        if len(sizes) > 1:
-            raise ValueError(f"{where}: frames have different sizes {sorted(sizes)}; resize them to one size")
-        images = _check_frames(np.stack(frames), where)
-        extra = {k: np.load(path / f"{k}.npy", allow_pickle=False) for k in _FOLDER_ARRAYS if (path / f"{k}.npy").is_file()}
-        arrays = [images]
-    elif path.suffix.lower() == ".npy":
-        if len(image_keys) != 1:
-            raise ValueError(f"{where}: a .npy file holds one view, but image_keys={list(image_keys)}")
-        arrays = [_check_frames(np.load(path, allow_pickle=False), where)]
-        extra = {}
-    elif path.suffix.lower() == ".npz":
-        with np.load(path, allow_pickle=False) as z:
-            missing = [k for k in image_keys if k not in z.files]
-            if missing:
-                raise ValueError(f"{where}: no array named {missing[0]!r} (has {sorted(z.files)}); "
-                                 "pass image_keys=(...) naming the image arrays")
-            arrays = [_check_frames(z[k], f"{where}[{k}]") for k in image_keys]
-            extra = {k: z[k] for k in _FOLDER_ARRAYS if k in z.files}
-    elif not path.exists():
-        raise FileNotFoundError(f"no episode at {where}")
-    else:
-        raise ValueError(f"{where}: unsupported episode format; use .npz, .npy or a folder of images")
-    lengths = {a.shape[0] for a in arrays}
-    if len(lengths) > 1:
-        raise ValueError(f"{where}: views have different numbers of frames {sorted(lengths)}")
-    t = arrays[0].shape[0]
-    return Episode(arrays, *(None if k not in extra else _as_2d(extra[k], k, t, where) for k in _FOLDER_ARRAYS))
 
 
 def _describe_key_change(old: Mapping[str, Any], new: Mapping[str, Any]) -> List[str]:
@@ -544,124 +449,6 @@ def _entry(name: str, fp: Dict[str, Any], tensors: Mapping[str, Any]) -> Dict[st
     t, v, d = shape("features")
     return {"file": name, "input": fp, "length": t, "views": v, "feature_dim": d,
             "has_actions": "actions" in tensors, "has_proprio": "proprio" in tensors}
-
-
-def _read_manifest(cache_dir: Path) -> Optional[Dict[str, Any]]:
-    path = cache_dir / MANIFEST_NAME
-    try:
-        m = json.loads(path.read_text())
-    except FileNotFoundError:
-        return None
-    except (OSError, ValueError) as e:
-        logger.warning("unreadable cache manifest %s (%s): treating the cache as empty", path, e)
-        return None
-    return m if isinstance(m, dict) and isinstance(m.get("episodes"), dict) else None
-
-
-def _read_entry(cache_dir: Path, entry: Mapping[str, Any], key_hash: Optional[str]) -> Dict[str, torch.Tensor]:
-    from safetensors import safe_open
-
-    path = cache_dir / entry["file"]
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
-        if key_hash is not None and meta.get("key_hash") != key_hash:
-            raise StaleCacheError(f"{path} was written for another encoder/data config than its manifest says; "
-                                  "delete the cache folder and build it again")
-        return {k: f.get_tensor(k) for k in f.keys()}
-
-
-# ---------------------------------------------------------------------------- dataset
-class DemoFeatureDataset(Dataset):
-    """``(features (V, frames, D), proprio (P,), action (A,))`` BC samples from a feature cache.
-
-    ``features[:, -1]`` is the current step; earlier slots hold the previous steps, and at an
-    episode's start the first frame is repeated (CortexBench's padding). ``proprio`` is empty
-    (``P = 0``) if the episodes have none.
-
-    ``source``: a :class:`FeatureCache` (checked against its encoder) or a cache folder
-    (read as it is; no encoder to check it against).
-    """
-
-    def __init__(self, source: Union[FeatureCache, PathLike], frames: int = 1, *, require_actions: bool = True) -> None:
-        if not isinstance(frames, int) or frames < 1:
-            raise ValueError(f"frames must be an integer >= 1, got {frames!r}")
-        self.frames = frames
-        if isinstance(source, FeatureCache):
-            episodes = source.load()
-        else:
-            cache_dir = Path(source).expanduser()
-            m = _read_manifest(cache_dir)
-            if m is None:
-                raise FileNotFoundError(f"no feature cache in {cache_dir} (build one with FeatureCache(...).build(...))")
-            if not m.get("complete"):
-                raise StaleCacheError(f"the feature cache in {cache_dir} is incomplete (an interrupted build); "
-                                      "run FeatureCache(...).build(...) again to finish it")
-            episodes = [_read_entry(cache_dir, m["episodes"][s], m.get("key_hash")) for s in m["order"]]
-        if not episodes:
-            raise ValueError("the feature cache holds no episodes")
-        self._setup(episodes, require_actions)
-
-    def _setup(self, episodes: List[Dict[str, torch.Tensor]], require_actions: bool) -> None:
-        shapes = {tuple(e["features"].shape[1:]) for e in episodes}
-        if len(shapes) > 1:
-            raise ValueError(f"episodes have different feature shapes (V, D): {sorted(shapes)}")
-        has_a = [("actions" in e) for e in episodes]
-        has_p = [("proprio" in e) for e in episodes]
-        if require_actions and not all(has_a):
-            raise ValueError(f"{has_a.count(False)} episode(s) have no actions; BC needs them: store them in the "
-                             "npz under 'actions' (or as actions.npy inside an image folder)")
-        if any(has_p) and not all(has_p):
-            raise ValueError("some episodes have proprio and some do not; give every episode proprio or none")
-        lengths = [int(e["features"].shape[0]) for e in episodes]
-        self.episode_lengths: List[int] = lengths
-        self.features = torch.cat([e["features"].float() for e in episodes], 0)  # (N, V, D)
-        n = self.features.shape[0]
-        self.actions = (torch.cat([e["actions"].float() for e in episodes], 0) if all(has_a)
-                        else torch.zeros(n, 0))
-        self.proprio = (torch.cat([e["proprio"].float() for e in episodes], 0) if all(has_p)
-                        else torch.zeros(n, 0))
-        starts = torch.tensor([0] + lengths[:-1]).cumsum(0)
-        self._start = torch.repeat_interleave(starts, torch.tensor(lengths))  # episode start of every step
-        self._offsets = torch.arange(self.frames) - (self.frames - 1)
-
-    # ------------------------------------------------------------------ shape info
-    @property
-    def views(self) -> int:
-        return int(self.features.shape[1])
-
-    @property
-    def feature_dim(self) -> int:
-        return int(self.features.shape[2])
-
-    @property
-    def proprio_dim(self) -> int:
-        return int(self.proprio.shape[1])
-
-    @property
-    def action_dim(self) -> int:
-        return int(self.actions.shape[1])
-
-    @property
-    def num_episodes(self) -> int:
-        return len(self.episode_lengths)
-
-    def __len__(self) -> int:
-        return int(self.features.shape[0])
-
-    # ------------------------------------------------------------------ samples
-    def windows(self, index: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """Batched samples: ``(B, V, frames, D)``, ``(B, P)``, ``(B, A)`` for step indices ``(B,)``."""
-        index = torch.as_tensor(index, dtype=torch.long)
-        if index.numel() and (index.min() < -len(self) or index.max() >= len(self)):
-            raise IndexError(f"index out of range for a dataset of {len(self)} steps")
-        index = index % len(self)
-        src = torch.maximum(index[:, None] + self._offsets, self._start[index][:, None])  # (B, frames)
-        feats = self.features[src].permute(0, 2, 1, 3)  # (B, frames, V, D) -> (B, V, frames, D)
-        return feats, self.proprio[index], self.actions[index]
-
-    def __getitem__(self, i: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        f, p, a = self.windows(torch.tensor([int(i)]))
-        return f[0], p[0], a[0]
 
 
 __all__: Sequence[str] = ("FeatureCache", "DemoFeatureDataset", "StaleCacheError", "BuildReport", "Episode",

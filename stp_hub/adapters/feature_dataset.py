@@ -1,0 +1,155 @@
+"""Reading a feature cache: its manifest, its episode files, and BC samples (:class:`DemoFeatureDataset`).
+
+The writing side is :class:`~stp_hub.adapters.cache.FeatureCache`; this module sits below it
+(the cache imports it, never the reverse), so a finished cache folder can be read without an
+encoder.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Protocol, Sequence, Tuple, Union
+
+import torch
+from torch.utils.data import Dataset
+
+from ..errors import STPHubError
+
+logger = logging.getLogger("stp_hub.adapters.cache")
+
+PathLike = Union[str, "os.PathLike[str]"]
+MANIFEST_NAME = "manifest.json"
+
+
+class StaleCacheError(STPHubError, ValueError):
+    """The cache on disk was built from other weights, data config or input files."""
+
+
+class CheckedCache(Protocol):
+    """What :class:`DemoFeatureDataset` needs of a :class:`~stp_hub.adapters.FeatureCache`."""
+
+    def load(self) -> List[Dict[str, torch.Tensor]]: ...
+
+
+def _read_manifest(cache_dir: Path) -> Optional[Dict[str, Any]]:
+    path = cache_dir / MANIFEST_NAME
+    try:
+        m = json.loads(path.read_text())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError) as e:
+        logger.warning("unreadable cache manifest %s (%s): treating the cache as empty", path, e)
+        return None
+    return m if isinstance(m, dict) and isinstance(m.get("episodes"), dict) else None
+
+
+def _read_entry(cache_dir: Path, entry: Mapping[str, Any], key_hash: Optional[str]) -> Dict[str, torch.Tensor]:
+    from safetensors import safe_open
+
+    path = cache_dir / entry["file"]
+    with safe_open(str(path), framework="pt") as f:
+        meta = f.metadata() or {}
+        if key_hash is not None and meta.get("key_hash") != key_hash:
+            raise StaleCacheError(f"{path} was written for another encoder/data config than its manifest says; "
+                                  "delete the cache folder and build it again")
+        return {k: f.get_tensor(k) for k in f.keys()}
+
+
+# ---------------------------------------------------------------------------- dataset
+class DemoFeatureDataset(Dataset):
+    """``(features (V, frames, D), proprio (P,), action (A,))`` BC samples from a feature cache.
+
+    ``features[:, -1]`` is the current step; earlier slots hold the previous steps, and at an
+    episode's start the first frame is repeated (CortexBench's padding). ``proprio`` is empty
+    (``P = 0``) if the episodes have none.
+
+    ``source``: a :class:`FeatureCache` (checked against its encoder) or a cache folder
+    (read as it is; no encoder to check it against).
+    """
+
+    def __init__(self, source: Union[CheckedCache, PathLike], frames: int = 1, *, require_actions: bool = True) -> None:
+        if not isinstance(frames, int) or frames < 1:
+            raise ValueError(f"frames must be an integer >= 1, got {frames!r}")
+        self.frames = frames
+        if not isinstance(source, (str, os.PathLike)):  # a FeatureCache (this module sits below it)
+            episodes = source.load()
+        else:
+            cache_dir = Path(source).expanduser()
+            m = _read_manifest(cache_dir)
+            if m is None:
+                raise FileNotFoundError(f"no feature cache in {cache_dir} (build one with FeatureCache(...).build(...))")
+            if not m.get("complete"):
+                raise StaleCacheError(f"the feature cache in {cache_dir} is incomplete (an interrupted build); "
+                                      "run FeatureCache(...).build(...) again to finish it")
+            episodes = [_read_entry(cache_dir, m["episodes"][s], m.get("key_hash")) for s in m["order"]]
+        if not episodes:
+            raise ValueError("the feature cache holds no episodes")
+        self._setup(episodes, require_actions)
+
+    def _setup(self, episodes: List[Dict[str, torch.Tensor]], require_actions: bool) -> None:
+        shapes = {tuple(e["features"].shape[1:]) for e in episodes}
+        if len(shapes) > 1:
+            raise ValueError(f"episodes have different feature shapes (V, D): {sorted(shapes)}")
+        has_a = [("actions" in e) for e in episodes]
+        has_p = [("proprio" in e) for e in episodes]
+        if require_actions and not all(has_a):
+            raise ValueError(f"{has_a.count(False)} episode(s) have no actions; BC needs them: store them in the "
+                             "npz under 'actions' (or as actions.npy inside an image folder)")
+        if any(has_p) and not all(has_p):
+            raise ValueError("some episodes have proprio and some do not; give every episode proprio or none")
+        lengths = [int(e["features"].shape[0]) for e in episodes]
+        self.episode_lengths: List[int] = lengths
+        self.features = torch.cat([e["features"].float() for e in episodes], 0)  # (N, V, D)
+        n = self.features.shape[0]
+        self.actions = (torch.cat([e["actions"].float() for e in episodes], 0) if all(has_a)
+                        else torch.zeros(n, 0))
+        self.proprio = (torch.cat([e["proprio"].float() for e in episodes], 0) if all(has_p)
+                        else torch.zeros(n, 0))
+        starts = torch.tensor([0] + lengths[:-1]).cumsum(0)
+        self._start = torch.repeat_interleave(starts, torch.tensor(lengths))  # episode start of every step
+        self._offsets = torch.arange(self.frames) - (self.frames - 1)
+
+    # ------------------------------------------------------------------ shape info
+    @property
+    def views(self) -> int:
+        return int(self.features.shape[1])
+
+    @property
+    def feature_dim(self) -> int:
+        return int(self.features.shape[2])
+
+    @property
+    def proprio_dim(self) -> int:
+        return int(self.proprio.shape[1])
+
+    @property
+    def action_dim(self) -> int:
+        return int(self.actions.shape[1])
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_lengths)
+
+    def __len__(self) -> int:
+        return int(self.features.shape[0])
+
+    # ------------------------------------------------------------------ samples
+    def windows(self, index: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Batched samples: ``(B, V, frames, D)``, ``(B, P)``, ``(B, A)`` for step indices ``(B,)``."""
+        index = torch.as_tensor(index, dtype=torch.long)
+        if index.numel() and (index.min() < -len(self) or index.max() >= len(self)):
+            raise IndexError(f"index out of range for a dataset of {len(self)} steps")
+        index = index % len(self)
+        src = torch.maximum(index[:, None] + self._offsets, self._start[index][:, None])  # (B, frames)
+        feats = self.features[src].permute(0, 2, 1, 3)  # (B, frames, V, D) -> (B, V, frames, D)
+        return feats, self.proprio[index], self.actions[index]
+
+    def __getitem__(self, i: int) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        f, p, a = self.windows(torch.tensor([int(i)]))
+        return f[0], p[0], a[0]
+
+
+__all__: Sequence[str] = ("DemoFeatureDataset", "StaleCacheError")
