@@ -23,7 +23,8 @@ import torch
 from tests.kit.published import random_state_dict
 from tests.kit.reference import reference_cls
 from stp_hub import load_stp
-from stp_hub.encoder import STPEncoder, _mkldnn_fused, build_encoder, thread_limit
+from stp_hub.encoder import STPEncoder, build_encoder, thread_limit
+from stp_hub.inference.fused import mkldnn_fused as _mkldnn_fused
 from stp_hub.layout import split_encoder
 from stp_hub.registry import ArchConfig, DataConfig
 from stp_hub.transforms import Preprocessor
@@ -103,7 +104,7 @@ def test_fold_follows_dtype_change():
     enc.extract(imgs)
     enc.to(torch.bfloat16)
     assert enc.extract(imgs).dtype == torch.float32
-    assert enc._fold_cache is not None and enc._fold_cache[1].dtype == torch.bfloat16
+    assert enc.feature_extractor().folded.cached is not None and enc.feature_extractor().folded.cached[0].dtype == torch.bfloat16
 
 
 # ---------------------------------------------------------------------------- position table, dtypes
@@ -270,12 +271,12 @@ def test_compiled_plumbing_matches_eager_and_follows_weight_changes():
         warnings.simplefilter("error", RuntimeWarning)  # no fallback allowed here
         assert (enc.extract(imgs) - want).abs().max().item() <= FOLD_TOL
         assert (enc(x) - want_fwd).abs().max().item() <= FOLD_TOL
-    assert enc._compiled is not None and enc.is_compiled
+    assert enc._compiler.compiled is not None and enc.is_compiled
     enc.load_state_dict(tiny_encoder(seed=2).state_dict())  # new weights: compiled code is dropped
-    assert enc._compiled is None
+    assert enc._compiler.compiled is None
     assert (enc.extract(imgs) - plain_cls(enc, imgs)).abs().max().item() <= FOLD_TOL
     clone = copy.deepcopy(enc)  # a copy compiles its own code, never calls into the original
-    assert clone._compiled is None and clone.is_compiled
+    assert clone._compiler.compiled is None and clone.is_compiled
     assert torch.equal(clone.extract(imgs), enc.extract(imgs))
     buf = io.BytesIO()
     torch.save(enc, buf)  # compiled callables are not pickled
@@ -285,7 +286,7 @@ def test_compiled_plumbing_matches_eager_and_follows_weight_changes():
 def test_compiled_path_runs_a_large_cpu_batch_in_fixed_chunks(monkeypatch):
     """Like the eager fused blocks, the compiled call sees chunks of ~FUSED_ROWS token rows
     (here forced to 2 images): chunks 2, 2, 1 for 5 images, and the same features."""
-    import stp_hub.encoder as encoder_mod
+    import stp_hub.inference.fused as encoder_mod
 
     enc = tiny_encoder(seed=3)
     imgs = uint8_images(5)
@@ -294,8 +295,8 @@ def test_compiled_path_runs_a_large_cpu_batch_in_fixed_chunks(monkeypatch):
     enc.compile_for_inference(backend="eager")
     enc.extract(imgs[:1])  # builds the compiled callable
     seen = []
-    inner = enc._compiled["fn"]
-    enc._compiled["fn"] = lambda kind, x, *extra: seen.append(x.shape[0]) or inner(kind, x, *extra)
+    inner = enc._compiler.compiled["fn"]
+    enc._compiler.compiled["fn"] = lambda kind, x, *extra: seen.append(x.shape[0]) or inner(kind, x, *extra)
     got = enc.extract(imgs)
     assert seen == [2, 2, 1]
     assert (got - want).abs().max().item() <= FOLD_TOL
@@ -303,7 +304,7 @@ def test_compiled_path_runs_a_large_cpu_batch_in_fixed_chunks(monkeypatch):
 
 def test_load_stp_compile_flag():
     enc = load_stp("vit-b16", pretrained=False, compile=True)
-    assert enc.is_compiled and enc._compile_opts["freezing"] is True
+    assert enc.is_compiled and enc._compiler.opts["freezing"] is True
 
 
 @pytest.mark.slow
