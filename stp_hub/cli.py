@@ -7,7 +7,6 @@ means a bug. ``STP_HUB_DEBUG=1`` shows tracebacks anyway.
 from __future__ import annotations
 
 import argparse
-import glob
 import json
 import os
 import sys
@@ -15,8 +14,8 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 from ._atomic import atomic_write_bytes
+from .io.images import IMAGE_EXTENSIONS, find_images  # noqa: F401  (the one list and finder; names kept here)
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif", ".ppm", ".pgm")
 OUT_FORMATS = (".npy", ".safetensors", ".pt")
 
 
@@ -36,42 +35,6 @@ def checked_out_path(out: str, suffixes: Sequence[str], force: bool, *, also: Se
     if existing is not None and not force:
         raise error(f"{existing} already exists; pass --force to overwrite it")
     return path
-
-
-def find_images(inputs: Sequence[str]) -> List[Path]:
-    """Expand files, directories (recursively) and globs into a sorted, de-duplicated list.
-
-    Order: inputs in the order given; within a directory or glob, sorted paths.
-    """
-    out: List[Path] = []
-    seen = set()
-
-    def add(p: Path) -> None:
-        key = os.path.realpath(p)
-        if key not in seen:
-            seen.add(key)
-            out.append(p)
-
-    for item in inputs:
-        p = Path(item).expanduser()
-        if p.is_dir():
-            found = sorted(q for q in p.rglob("*") if q.is_file() and q.suffix.lower() in IMAGE_EXTENSIONS)
-            if not found:
-                raise CLIError(f"no images ({', '.join(IMAGE_EXTENSIONS[:4])}, ...) found under {p}")
-            for q in found:
-                add(q)
-        elif p.is_file():
-            add(p)
-        elif any(c in item for c in "*?["):
-            matches = sorted(Path(m) for m in glob.glob(os.path.expanduser(item), recursive=True))
-            files = [m for m in matches if m.is_file()]
-            if not files:
-                raise CLIError(f"the pattern {item!r} matches no files")
-            for q in files:
-                add(q)
-        else:
-            raise CLIError(f"input {item!r} does not exist")
-    return out
 
 
 def _sidecar(out: Path) -> Path:

@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .io.images import open_image
 from .registry import DataConfig
 
 ImageInput = Any  # PIL.Image | list[PIL.Image] | np.ndarray | torch.Tensor | list of arrays/tensors
@@ -227,15 +228,9 @@ def preprocess(images: ImageInput, data_config: Optional[DataConfig] = None, *,
     return Preprocessor(data_config or DataConfig())(images, device=device, dtype=dtype)
 
 
-def load_image(path: Union[str, "os.PathLike[str]"]) -> Any:
-    """Open an image file as RGB PIL with a clear error for unreadable files."""
-    from PIL import Image, UnidentifiedImageError
+#: Open an image file as RGB PIL with a clear error for unreadable files (the one reader,
+#: :func:`stp_hub.io.images.open_image`; this name is kept).
+load_image = open_image
 
-    try:
-        with Image.open(path) as im:
-            im.load()
-            return im.convert("RGB")
-    except (UnidentifiedImageError, OSError) as e:
-        raise ValueError(f"cannot read image {path}: {e}") from None
 
 __all__: Sequence[str] = ("Preprocessor", "preprocess", "load_image")
