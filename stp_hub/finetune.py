@@ -24,6 +24,8 @@ from typing import Any, Dict, Iterable, List, Optional, Tuple
 
 from torch import nn
 
+from .optim import param_groups as _param_groups
+
 __all__ = ["layer_id", "param_groups", "set_drop_path"]
 
 #: Parameters of the embedding stem (layer id 0).
@@ -46,8 +48,8 @@ def param_groups(enc: nn.Module, lr: float, layer_decay: float = 0.75, weight_de
     Each group holds ``params``, ``names`` (parameter names; not torch's own ``param_names``,
     which would forbid adding unnamed groups), ``lr`` (already scaled), ``lr_scale`` (for
     schedulers that set ``lr = base_lr * lr_scale`` per step, as MAE's does),
-    ``weight_decay`` and ``layer_id``. Only trainable parameters are included, so call
-    ``enc.unfreeze()`` first (a frozen encoder raises, rather than silently training nothing).
+    ``weight_decay``, ``layer_id`` and ``group_name`` (built by :func:`stp_hub.optim.param_groups`).
+    Only trainable parameters are included, so call ``enc.unfreeze()`` first (a frozen encoder raises, rather than silently training nothing).
     ``no_weight_decay`` defaults to the model's ``no_weight_decay()`` (the tokens).
     """
     if not 0.0 < layer_decay <= 1.0:
@@ -58,26 +60,12 @@ def param_groups(enc: nn.Module, lr: float, layer_decay: float = 0.75, weight_de
     if blocks is None:
         raise TypeError(f"param_groups expects a ViT with .blocks (an STPEncoder), got {type(enc).__name__}")
     depth = len(blocks)
-    skip = set(no_weight_decay if no_weight_decay is not None else getattr(enc, "no_weight_decay", set)())
-    groups: Dict[Tuple[int, bool], Dict[str, Any]] = {}
-    for name, p in enc.named_parameters():
-        if not p.requires_grad:
-            continue
-        lid = layer_id(name, depth)
-        decay = not (p.ndim <= 1 or name in skip)
-        scale = layer_decay ** (depth + 1 - lid)
-        group = groups.get((lid, decay))
-        if group is None:
-            group = groups[(lid, decay)] = {
-                "params": [], "names": [], "lr": lr * scale, "lr_scale": scale,
-                "weight_decay": weight_decay if decay else 0.0, "layer_id": lid,
-            }
-        group["params"].append(p)
-        group["names"].append(name)
+    groups = _param_groups(enc, weight_decay, lr=lr, layer_decay=layer_decay, layer_of=lambda n: layer_id(n, depth),
+                           num_layers=depth + 1, no_weight_decay=no_weight_decay, decay_first=False)
     if not groups:
         raise ValueError("the encoder has no trainable parameters (it is frozen, as load_stp returns it): "
                          "call enc.unfreeze() before building fine-tuning parameter groups")
-    return [groups[k] for k in sorted(groups, key=lambda k: (k[0], k[1]))]
+    return groups
 
 
 def set_drop_path(enc: nn.Module, rate: float) -> nn.Module:

@@ -40,6 +40,7 @@ from ..encoder import STPEncoder
 from ..errors import CheckpointError, NoPretrainedWeightsError
 from ..layout import (Shape, describe_problems, encoder_layout, full_layout, infer_arch,
                       is_encoder_key, layout_problems, sincos_pos_table, split_encoder, strip_wrapper_prefixes)
+from ..optim import param_groups as _param_groups
 from ..registry import FULL_FILE, ArchConfig, DecoderConfig, get_variant, is_registered, resolve_source
 from ..vit import Attention, Block, Mlp
 from .masking import masked_mse, num_kept, pixel_target, random_masking
@@ -257,14 +258,9 @@ class STPPretrainModel(nn.Module):
                 if p.ndim <= 1 or n.endswith(".bias") or n in ("encoder.cls_token", "mask_token")}
 
     def param_groups(self, weight_decay: float) -> List[Dict[str, Any]]:
-        """Two AdamW groups (decayed, not decayed) of the trainable parameters, MAE-style."""
-        skip = self.no_weight_decay_names()
-        decay, no_decay = [], []
-        for n, p in self.named_parameters():
-            if p.requires_grad:
-                (no_decay if n in skip else decay).append(p)
-        return [{"params": decay, "weight_decay": float(weight_decay)},
-                {"params": no_decay, "weight_decay": 0.0}]
+        """Two AdamW groups (decayed, not decayed) of the trainable parameters, MAE-style
+        (:func:`stp_hub.optim.param_groups`; parameter names are in each group's ``names``)."""
+        return _param_groups(self, weight_decay)
 
     # ------------------------------------------------------------------ position tables
     def _decoder_pos(self, gh: int, gw: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:

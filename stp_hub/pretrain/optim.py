@@ -9,10 +9,12 @@ decay 0.05 on matrices only, ``lr = blr * effective_batch / 256``, linear warmup
 from __future__ import annotations
 
 import math
-from typing import Any, Dict, Iterable, List, Sequence, Set, Tuple
+from typing import Any, Dict, Iterable, List, Sequence, Tuple
 
 import torch
 from torch import nn
+
+from ..optim import param_groups as _param_groups
 
 __all__ = ["absolute_lr", "cosine_lr", "param_groups", "build_optimizer", "set_lr", "PAPER_BETAS",
            "PAPER_WEIGHT_DECAY", "PAPER_BLR"]
@@ -51,34 +53,17 @@ def cosine_lr(it: float, total: float, warmup: float, lr: float, min_lr: float =
     return min_lr + (lr - min_lr) * 0.5 * (1.0 + math.cos(math.pi * (it - warmup) / (total - warmup)))
 
 
-def _no_decay_names(model: nn.Module) -> Set[str]:
-    fn = getattr(model, "no_weight_decay_names", None)
-    if callable(fn):
-        return set(fn())
-    # A generic module: biases, every 1-D tensor (norms) and token-like parameters.
-    return {n for n, p in model.named_parameters() if p.ndim <= 1 or n.endswith(".bias") or n.endswith("_token")}
-
-
 def param_groups(model: nn.Module, weight_decay: float) -> List[Dict[str, Any]]:
     """Two AdamW groups: ``"decay"`` (matrices) and ``"no_decay"`` (biases, norms, tokens).
 
-    Which names skip decay is the model's own definition (``no_weight_decay_names``). Only
-    trainable parameters are included; the fixed sin-cos tables are buffers, so they are never
-    optimised. Parameters are given as ``(name, tensor)`` pairs, so torch records
-    ``param_names`` in each group (and in the optimizer state dict); each group also carries
-    ``group_name``. Both are plain strings, so the state dict loads with ``weights_only=True``.
+    Which names skip decay is the model's own definition (``no_weight_decay_names``), through
+    the one rule of :func:`stp_hub.optim.no_decay_names`. Only trainable parameters are
+    included; the fixed sin-cos tables are buffers, so they are never optimised. Parameters are
+    given as ``(name, tensor)`` pairs, so torch records ``param_names`` in each group (and in the
+    optimizer state dict); each group also carries ``group_name``. Both are plain strings, so
+    the state dict loads with ``weights_only=True``.
     """
-    skip = _no_decay_names(model)
-    groups: Dict[str, Tuple[List[str], List[torch.Tensor]]] = {"decay": ([], []), "no_decay": ([], [])}
-    for name, p in model.named_parameters():
-        if not p.requires_grad:
-            continue
-        names, params = groups["no_decay" if name in skip else "decay"]
-        names.append(name)
-        params.append(p)
-    return [{"params": list(zip(names, params)), "weight_decay": float(weight_decay) if key == "decay" else 0.0,
-             "group_name": key}
-            for key, (names, params) in groups.items() if params]
+    return _param_groups(model, weight_decay, torch_names=True, decay_first=True)
 
 
 def build_optimizer(model: nn.Module, lr: float, weight_decay: float = PAPER_WEIGHT_DECAY,
