@@ -39,6 +39,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..inference.extractor import FeatureExtractor
 from ..registry import IMAGENET_MEAN, IMAGENET_STD
 
 __all__ = ["STPBackbone", "swap_act_backbone"]
@@ -78,6 +79,10 @@ class STPBackbone(nn.Module):
         self.resize = resize
         self.pool = int(pool)
         self.key = key
+        #: The one image-to-feature path; inputs arrive resized and normalised, so nothing is redone.
+        #: The map keeps the encoder's dtype and device; autograd runs when the encoder is unfrozen.
+        self.extractor = FeatureExtractor(encoder, output="feature_map", batch_size=None, out_dtype=None,
+                                          out_device=None, normalised=True)
         in_mean = torch.zeros(3) if input_mean is None else torch.tensor(list(input_mean), dtype=torch.float32)
         in_std = torch.ones(3) if input_std is None else torch.tensor(list(input_std), dtype=torch.float32)
         mean = torch.tensor(encoder.data_config.mean, dtype=torch.float32)
@@ -114,7 +119,10 @@ class STPBackbone(nn.Module):
             raise ValueError(f"image size {x.shape[-2]}x{x.shape[-1]} is not a multiple of the patch size {p}: "
                              f"pass STPBackbone(..., resize=({max(p, round(x.shape[-2] / p) * p)}, "
                              f"{max(p, round(x.shape[-1] / p) * p)})) or resize the camera images")
-        fmap = self.encoder.forward_feature_map(x)
+        if self.extractor.model is not self.encoder:  # the encoder was swapped after construction
+            self.extractor = FeatureExtractor(self.encoder, output="feature_map", batch_size=None, out_dtype=None,
+                                              out_device=None, normalised=True)
+        fmap = self.extractor(x)
         if self.pool > 1:
             fmap = F.avg_pool2d(fmap, self.pool, ceil_mode=True, count_include_pad=False)
         return {self.key: fmap}

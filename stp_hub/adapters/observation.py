@@ -21,12 +21,13 @@ reference harness. Both modes give ``T * D`` numbers per view.
 
 from __future__ import annotations
 
-import contextlib
 from typing import Any, Optional, Sequence, Union
 
 import numpy as np
 import torch
 from torch import nn
+
+from ..inference.extractor import FeatureExtractor
 
 FUSE_MODES = ("concat", "flare")
 ArrayLike = Union[torch.Tensor, np.ndarray]
@@ -99,8 +100,6 @@ class ObservationEncoder(nn.Module):
         if not hasattr(encoder, "data_config") or not hasattr(encoder, "embed_dim"):
             raise TypeError(f"encoder must be an STPEncoder (with data_config and embed_dim), "
                             f"got {type(encoder).__name__}; load one with stp_hub.load_stp(...)")
-        from ..transforms import Preprocessor
-
         self.encoder = encoder
         self.views, self.frames, self.proprio_dim = int(views), int(frames), int(proprio_dim)
         self.fuse = check_fuse(fuse)
@@ -109,8 +108,10 @@ class ObservationEncoder(nn.Module):
         #: Width of the output vector: ``views * frames * feature_dim + proprio_dim``.
         self.output_dim = fused_dim(self.feature_dim, views=self.views, frames=self.frames,
                                     proprio_dim=self.proprio_dim)
-        self._pre = Preprocessor(encoder.data_config)
-        self._pre_config = encoder.data_config
+        #: The one image-to-feature path (:class:`~stp_hub.inference.FeatureExtractor`): [CLS] features,
+        #: float32, on the encoder's device, all images in one call; autograd when the encoder is unfrozen.
+        self.extractor = FeatureExtractor(encoder, output="cls", batch_size=None, out_dtype=torch.float32,
+                                          out_device=None, normalised=self.prenormalised)
 
     # ------------------------------------------------------------------ frozen state
     @property
@@ -126,31 +127,29 @@ class ObservationEncoder(nn.Module):
             self.encoder.train(False)  # a frozen encoder is evaluated in eval mode (paper protocol)
         return self
 
-    def _preprocessor(self):
-        if self._pre_config != self.encoder.data_config:  # data config replaced after construction
-            from ..transforms import Preprocessor
-
-            self._pre, self._pre_config = Preprocessor(self.encoder.data_config), self.encoder.data_config
-        return self._pre
-
     # ------------------------------------------------------------------ pieces
+    def _check_pixels(self, images: torch.Tensor) -> None:
+        if self.prenormalised and not images.is_floating_point():
+            raise ValueError(f"prenormalised=True expects float images normalised with the encoder's "
+                             f"mean/std, got dtype {images.dtype}; pass raw uint8 images with "
+                             "prenormalised=False (the default)")
+
+    def _hint(self, images: torch.Tensor, error: ValueError) -> ValueError:
+        if not self.prenormalised and images.is_floating_point() and "[0, 1]" in str(error):
+            return ValueError(f"{error}. If the images are already normalised with the encoder's data config, "
+                              "build the ObservationEncoder with prenormalised=True")
+        return error
+
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
         """``(N, 3, H, W)`` raw images -> the encoder's normalised input (one batch)."""
-        enc = self.encoder
-        device, dtype = getattr(enc, "device", None), getattr(enc, "dtype", torch.float32)
-        if self.prenormalised:
-            if not images.is_floating_point():
-                raise ValueError(f"prenormalised=True expects float images normalised with the encoder's "
-                                 f"mean/std, got dtype {images.dtype}; pass raw uint8 images with "
-                                 "prenormalised=False (the default)")
-            return images.to(device=device, dtype=dtype)
+        self._check_pixels(images)
         try:
-            return self._preprocessor()(images, device=device, dtype=dtype)
+            return self.extractor.preprocess(images)
         except ValueError as e:
-            if images.is_floating_point() and "[0, 1]" in str(e):
-                raise ValueError(f"{e}. If the images are already normalised with the encoder's data config, "
-                                 "build the ObservationEncoder with prenormalised=True") from None
-            raise
+            hinted = self._hint(images, e)
+            if hinted is e:
+                raise
+            raise hinted from None
 
     def encode_frames(self, images: ArrayLike) -> torch.Tensor:
         """[CLS] features ``(N, D)`` (float32) of ``(N, 3, H, W)`` images, in one encoder call."""
@@ -159,9 +158,15 @@ class ObservationEncoder(nn.Module):
             raise ValueError(f"expected images of shape (N, 3, H, W), got {_shape(x)}")
         if x.shape[0] == 0:
             raise ValueError("empty batch: expected at least one image")
-        x = self.preprocess(x)
-        with torch.no_grad() if self.encoder_frozen else contextlib.nullcontext():
-            feats = self.encoder(x)
+        self._check_pixels(x)
+        try:
+            # a frozen encoder runs without autograd (as torch.no_grad()); an unfrozen one is trained through
+            feats = self.extractor(x, grad=None if not self.encoder_frozen else False)
+        except ValueError as e:
+            hinted = self._hint(x, e)
+            if hinted is e:
+                raise
+            raise hinted from None
         if feats.ndim != 2 or feats.shape[1] != self.feature_dim:
             raise ValueError(f"the encoder returned shape {_shape(feats)}, expected (N, {self.feature_dim}) [CLS] features")
         return feats.float()

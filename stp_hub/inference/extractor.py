@@ -45,7 +45,8 @@ class FeatureExtractor:
     (``None``: autograd runs when it is enabled and the model has trainable parameters, or the
     input requires grad, as when fine-tuning through a policy; ``False``: ``torch.no_grad()``).
 
-    Without autograd, uint8 pixels go straight into the patch-embed conv with the normalisation
+    Forward hooks on the model itself get a normal call: with one registered, ``output="cls"`` runs
+    ``model(x)`` on the normalised batch. Without autograd, uint8 pixels go straight into the patch-embed conv with the normalisation
     folded into it (no float copy of the batch), and eager inference uses the fused CPU blocks.
     On CUDA, batches travel through pinned memory with non-blocking copies and features stay on
     the GPU until the end, so the CPU prepares batch i+1 while the GPU runs batch i.
@@ -136,7 +137,8 @@ class FeatureExtractor:
                 from tqdm.auto import tqdm
 
                 batches = tqdm(batches, total=total, desc="extract", unit="batch")
-            fold = not with_grad and can_fold(self.model) and hasattr(self.model, "forward_tokens")
+            hooked = output == "cls" and _has_hooks(self.model)
+            fold = not with_grad and not hooked and can_fold(self.model) and hasattr(self.model, "forward_tokens")
             cuda = device.type == "cuda"
             outs: List[torch.Tensor] = []
             for x in batches:
@@ -144,11 +146,12 @@ class FeatureExtractor:
                     x = x.pin_memory()
                 if self.normalised:
                     x = self._normalised_input(x, device, dtype)
-                    feats = self._features(x, output, raw=False)
+                    feats = self._features(x, output, raw=False, hooked=hooked)
                 elif x.dtype == torch.uint8 and fold:
                     feats = self._features(x.to(device, non_blocking=True), output, raw=True)
                 else:
-                    feats = self._features(self.preprocessor.normalise(x, device, dtype), output, raw=False)
+                    feats = self._features(self.preprocessor.normalise(x, device, dtype), output, raw=False,
+                                           hooked=hooked)
                 # a copy for [CLS], so the batch's token tensor is freed; stays on the device until the end
                 outs.append(feats.to(dtype=odtype or feats.dtype, copy=output == "cls"))
             out = outs[0] if len(outs) == 1 else torch.cat(outs, 0)
@@ -170,9 +173,10 @@ class FeatureExtractor:
         step = n if bs is None else bs
         return pre.resize_batches(parsed, step), -(-n // step)
 
-    def _features(self, x: torch.Tensor, output: str, *, raw: bool) -> torch.Tensor:
+    def _features(self, x: torch.Tensor, output: str, *, raw: bool, hooked: bool = False) -> torch.Tensor:
         m = self.model
-        if not hasattr(m, "forward_tokens"):  # a generic module: its forward is the [CLS] feature
+        if hooked or not hasattr(m, "forward_tokens"):
+            # a generic module's forward is its [CLS] feature; hooks on the model see a normal call
             return m(x)
         if raw:
             w, b = self.folded(m)
@@ -194,6 +198,13 @@ class FeatureExtractor:
     def __repr__(self) -> str:
         return (f"FeatureExtractor({type(self.model).__name__}, output={self.output!r}, batch_size={self.batch_size}, "
                 f"out_dtype={self.out_dtype}, out_device={self.out_device}, normalised={self.normalised})")
+
+
+def _has_hooks(model: nn.Module) -> bool:
+    from torch.nn.modules import module as _m
+
+    return bool(model._forward_hooks or model._forward_pre_hooks or getattr(_m, "_global_forward_hooks", None)
+                or getattr(_m, "_global_forward_pre_hooks", None))
 
 
 def _check_output(output: str) -> str:

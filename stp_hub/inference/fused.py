@@ -34,6 +34,8 @@ FUSED_ROWS = 1600
 _ENABLED = os.environ.get("STP_HUB_FUSED", "1").strip().lower() not in ("0", "false", "no", "off")
 _FAILED: Optional[str] = None  # the error that switched the fused path off, if one did
 _MKLDNN_OK: Dict[torch.dtype, bool] = {}
+#: The private op namespace the fused path calls (one reference, so a test can make it fail).
+_mkldnn: Any = torch.ops.mkldnn
 
 
 def set_fused_blocks(enable: bool = True) -> None:
@@ -108,7 +110,7 @@ def fused_block(blk: nn.Module, x: torch.Tensor, weight: Callable[[nn.Linear, in
     to use (plain, or pre-packed for oneDNN). Nothing is written in place: a failure part-way
     leaves ``x`` as it was, so the caller can rerun the plain blocks on it.
     """
-    mk = torch.ops.mkldnn
+    mk = _mkldnn
     a, m = blk.attn, blk.mlp
     b, n, c = x.shape
     rows = b * n
@@ -126,7 +128,7 @@ def fused_block(blk: nn.Module, x: torch.Tensor, weight: Callable[[nn.Linear, in
 
 
 def _reorder(w: torch.Tensor, rows: int) -> torch.Tensor:
-    return torch.ops.mkldnn._reorder_linear_weight(w, rows)
+    return _mkldnn._reorder_linear_weight(w, rows)
 
 
 class FusedBlocks(nn.Sequential):

@@ -1,0 +1,218 @@
+"""stp_hub.inference: the fused CPU blocks against the plain ones, their switches and their fallback.
+
+* fused vs plain blocks on the installed torch: fp32 within 2e-5 (same maths, other GEMM
+  kernels), bf16 within 5e-2 absolute and cosine >= 0.9999 against the fp32 model of the same
+  (rounded) weights, as the plain bf16 blocks are;
+* the global switch (``set_fused_blocks``, ``STP_HUB_FUSED=0``) and the per-module ``fuse``;
+* a fused op that raises: one ``RuntimeWarning``, the plain result, no further warnings, and the
+  path stays off for the process until re-armed;
+* derived caches (packed bf16 weights, the native position table's cast) follow in-place changes.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import warnings
+
+import pytest
+import torch
+
+import stp_hub.inference.fused as fused
+from stp_hub.encoder import STPEncoder, build_encoder
+from stp_hub.inference import fused_blocks_enabled, set_fused_blocks
+from stp_hub.layout import split_encoder
+from stp_hub.registry import ArchConfig
+from stp_hub.transforms import Preprocessor
+from tests.kit.published import random_state_dict
+
+TINY = ArchConfig(embed_dim=64, depth=2, num_heads=4)
+FP32_TOL = 2e-5
+
+
+def tiny_encoder(seed: int = 0, dtype=None) -> STPEncoder:
+    sd, _, _ = split_encoder(random_state_dict("encoder", seed=seed, embed_dim=64, depth=2, num_heads=4))
+    return build_encoder(TINY, sd, dtype=dtype)
+
+
+def batch(n: int = 3, seed: int = 0) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return Preprocessor()(torch.randint(0, 256, (n, 224, 224, 3), dtype=torch.uint8, generator=g))
+
+
+class _Ops(torch.utils._python_dispatch.TorchDispatchMode):
+    def __init__(self) -> None:
+        super().__init__()
+        self.names: set = set()
+
+    def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+        self.names.add(str(func))
+        return func(*args, **(kwargs or {}))
+
+
+def run(enc: STPEncoder, x: torch.Tensor):
+    """Tokens under inference mode, and whether the fused ops ran."""
+    with torch.inference_mode(), _Ops() as ops:
+        out = enc.forward_tokens(x.to(enc.dtype)).float()
+    return out, any("mkldnn._linear_pointwise" in n for n in ops.names)
+
+
+def plain(enc: STPEncoder, x: torch.Tensor) -> torch.Tensor:
+    enc.blocks.fuse = False
+    try:
+        return run(enc, x)[0]
+    finally:
+        enc.blocks.fuse = True
+
+
+@pytest.fixture(autouse=True)
+def _rearm():
+    set_fused_blocks(True)
+    yield
+    set_fused_blocks(True)
+
+
+def needs(dtype: torch.dtype) -> None:
+    if not fused.mkldnn_fused(dtype):
+        pytest.skip(f"oneDNN fused linear ops for {dtype} are not available here")
+
+
+# ---------------------------------------------------------------------------- fused vs plain
+def test_fp32_fused_matches_plain_blocks():
+    needs(torch.float32)
+    enc, x = tiny_encoder(), batch(10)  # 10 x 197 rows: more than one row chunk
+    got, ran = run(enc, x)
+    assert ran
+    assert (got - plain(enc, x)).abs().max().item() <= FP32_TOL
+
+
+def test_bf16_fused_matches_plain_blocks_at_the_stated_tolerance():
+    needs(torch.bfloat16)
+    enc = tiny_encoder(dtype="bf16")
+    fp32 = build_encoder(TINY, {k: v.float() for k, v in enc.state_dict().items()})
+    x = batch(4)
+    want = plain(fp32, x)
+    got, ran = run(enc, x)
+    assert ran
+    for out in (got, plain(enc, x)):
+        assert (out - want).abs().max().item() <= 5e-2
+        assert torch.nn.functional.cosine_similarity(out.flatten(1), want.flatten(1)).min().item() >= 0.9999
+
+
+# ---------------------------------------------------------------------------- switches
+def test_global_switch_turns_the_fused_path_off_and_on():
+    needs(torch.float32)
+    enc, x = tiny_encoder(), batch(2)
+    want = plain(enc, x)
+    set_fused_blocks(False)
+    assert not fused_blocks_enabled()
+    got, ran = run(enc, x)
+    assert not ran and torch.equal(got, want)
+    set_fused_blocks(True)
+    assert fused_blocks_enabled() and run(enc, x)[1]
+
+
+def test_per_module_switch_leaves_other_models_fused():
+    needs(torch.float32)
+    a, b, x = tiny_encoder(), tiny_encoder(), batch(2)
+    a.blocks.fuse = False
+    assert not run(a, x)[1]
+    assert run(b, x)[1]
+
+
+def test_env_var_disables_at_import():
+    code = "import stp_hub.inference as i; print(i.fused_blocks_enabled())"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={"STP_HUB_FUSED": "0", "PATH": ""})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "False"
+
+
+def test_fused_path_steps_aside_for_autograd_and_hooks():
+    needs(torch.float32)
+    enc, x = tiny_encoder(), batch(1)
+    handle = enc.blocks[0].mlp.register_forward_hook(lambda m, i, o: None)
+    assert not run(enc, x)[1]
+    handle.remove()
+    assert run(enc, x)[1]
+    enc.unfreeze()
+    with _Ops() as ops:
+        enc.forward_tokens(x)
+    assert not any("mkldnn._linear_pointwise" in n for n in ops.names)
+
+
+# ---------------------------------------------------------------------------- fallback
+class _Failing:
+    """``torch.ops.mkldnn`` whose fused linear op raises: what a torch without it would do."""
+
+    def __init__(self, real, what: str) -> None:
+        self._real, self._what, self.calls = real, what, 0
+
+    def __getattr__(self, name):
+        if name == self._what:
+            def fail(*args, **kwargs):
+                self.calls += 1
+                raise RuntimeError(f"{name}: no kernel for this CPU")
+            return _Op(fail)
+        return getattr(self._real, name)
+
+
+class _Op:
+    """An op overload packet: callable, with a ``.binary`` overload."""
+
+    def __init__(self, fn) -> None:
+        self._fn, self.binary = fn, fn
+
+    def __call__(self, *args, **kwargs):
+        return self._fn(*args, **kwargs)
+
+
+@pytest.mark.parametrize("dtype,op", [(torch.float32, "_linear_pointwise"), (torch.bfloat16, "_reorder_linear_weight")])
+def test_a_failing_fused_op_warns_once_and_gives_the_plain_result(monkeypatch, dtype, op):
+    needs(dtype)
+    enc, x = tiny_encoder(dtype=dtype), batch(3)
+    want = plain(enc, x)
+    failing = _Failing(torch.ops.mkldnn, op)
+    monkeypatch.setattr(fused, "_mkldnn", failing)
+    with pytest.warns(RuntimeWarning, match="fused CPU blocks failed") as rec:
+        got, _ = run(enc, x)
+    assert len([w for w in rec if issubclass(w.category, RuntimeWarning)]) == 1
+    assert "no kernel for this CPU" in str(rec[0].message) and "set_fused_blocks" in str(rec[0].message)
+    assert failing.calls == 1 and torch.equal(got, want)
+    assert not fused_blocks_enabled()
+    other = tiny_encoder(seed=1, dtype=dtype)  # off for the process: no op call, no warning, plain result
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        again, ran = run(enc, x)
+        run(other, x)
+    assert not ran and failing.calls == 1 and torch.equal(again, want)
+    set_fused_blocks(True)  # re-armed: it tries (and here fails) again
+    with pytest.warns(RuntimeWarning, match="fused CPU blocks failed"):
+        run(enc, x)
+    assert failing.calls == 2
+
+
+# ---------------------------------------------------------------------------- derived caches
+def test_packed_bf16_weights_follow_in_place_changes():
+    needs(torch.bfloat16)
+    enc, x = tiny_encoder(dtype="bf16"), batch(2)
+    before, ran = run(enc, x)
+    assert ran
+    with torch.no_grad():
+        enc.blocks[0].mlp.fc1.weight.mul_(-1)  # same tensor, new version
+    after, _ = run(enc, x)
+    assert (after - before).abs().max().item() > 1e-2
+    assert (after - plain(enc, x)).abs().max().item() <= 5e-2
+    enc.load_state_dict(tiny_encoder(seed=4, dtype="bf16").state_dict())
+    assert (run(enc, x)[0] - plain(enc, x)).abs().max().item() <= 5e-2
+
+
+def test_native_position_table_cast_follows_the_buffer():
+    enc = tiny_encoder(dtype="bf16")
+    t = enc._pos_table(14, 14, torch.bfloat16, enc.device)
+    assert t is enc._pos_table(14, 14, torch.bfloat16, enc.device)  # cast once, not per call
+    with torch.no_grad():
+        enc.pos_embed.mul_(0.5)
+    assert torch.equal(enc._pos_table(14, 14, torch.bfloat16, enc.device), enc.pos_embed.to(torch.bfloat16))
+    other = enc._pos_table(15, 20, torch.float32, enc.device)
+    assert other.shape == (1, 1 + 300, 64)
