@@ -408,7 +408,7 @@ class FeatureCache:
         bs = self.batch_size
         for idx in groups.values():
             frames = torch.cat([items[i] for i in idx], 0)
-            feats = torch.cat([self._frames.encode_frames(frames[j:j + bs]).cpu() for j in range(0, len(frames), bs)])
+            feats = self._frames.extractor(frames, batch_size=bs, out_device="cpu", grad=False)  # the one path
             for i, f in zip(idx, feats.split([items[i].shape[0] for i in idx])):
                 outs[i] = f
         result, k = [], 0
