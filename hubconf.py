@@ -17,12 +17,13 @@ dependencies = ["torch", "torchvision", "timm", "huggingface_hub", "safetensors"
 def _load(variant: str, pretrained: bool, checkpoint, kwargs):
     from stp_hub.loader import load_stp
     from stp_hub.registry import get_variant
+    from stp_hub.sources import parse_source
 
     if checkpoint is None:
-        return load_stp(variant, pretrained=pretrained, **kwargs)
+        return load_stp(parse_source(variant), pretrained=pretrained, **kwargs)
     if not pretrained:
         raise ValueError("checkpoint=... loads weights; do not combine it with pretrained=False")
-    enc = load_stp(checkpoint, **kwargs)
+    enc = load_stp(parse_source(checkpoint), **kwargs)
     expected = get_variant(variant).arch
     if enc.arch != expected:
         raise ValueError(f"the checkpoint {checkpoint} holds a ViT with embed_dim={enc.arch.embed_dim}, "
@@ -52,5 +53,6 @@ def stp_vit_l16(pretrained: bool = False, checkpoint=None, **kwargs):
 def stp_encoder(name_or_path: str = "vit-b16", **kwargs):
     """Any source ``stp_hub.load_stp`` accepts: a model name, a checkpoint path, ``hf-hub:owner/repo``."""
     from stp_hub.loader import load_stp
+    from stp_hub.sources import parse_source
 
-    return load_stp(name_or_path, **kwargs)
+    return load_stp(parse_source(name_or_path), **kwargs)

@@ -44,10 +44,9 @@ from typing import List, Optional
 
 from huggingface_hub import ModelCardData
 
+from .errors import InvalidSourceError
 from .registry import ENV_REPO_ID, ArchConfig, get_variant, is_registered
-
-#: The prefix ``load_stp`` accepts for repos in stp_hub's own format.
-HF_HUB_PREFIX = "hf-hub:"
+from .sources import HF_HUB_PREFIX, FileSource, FolderSource, HubRepoSource, is_hub_repo_id, parse_source
 
 __all__ = ["render_model_card", "card_path", "available_cards", "encoder_param_count", "hub_repo_id",
            "CITATION_BIBTEX"]
@@ -115,19 +114,9 @@ def encoder_param_count(arch: ArchConfig, in_chans: int = 3) -> int:
     MLP with ``mlp_ratio``) + final LayerNorm, no head. Gives 85,798,656 for ViT-B/16,
     matching the published ``stp_vitb_encoder.pth``.
     """
-    d, p = arch.embed_dim, arch.patch_size
-    hidden = int(d * arch.mlp_ratio)
-    tokens = 1 + (arch.img_size // p) ** 2
-    qkv_bias = 3 * d if arch.qkv_bias else 0
-    block = (
-        2 * d                          # norm1
-        + 3 * d * d + qkv_bias         # attn.qkv
-        + d * d + d                    # attn.proj
-        + 2 * d                        # norm2
-        + hidden * d + hidden          # mlp.fc1
-        + d * hidden + d               # mlp.fc2
-    )
-    return d + tokens * d + (d * in_chans * p * p + d) + arch.depth * block + 2 * d
+    from .layout import count_parameters, encoder_layout  # the one counter, over the one layout
+
+    return count_parameters(encoder_layout(arch, in_chans))
 
 
 def _with_extra(text: str, extra: str) -> str:
@@ -178,26 +167,33 @@ def _architecture_section(variant_name: str) -> str:
     )
 
 
-_REPO_ID = re.compile(r"^([A-Za-z0-9][\w.\-]*)/([\w.\-]+?)(?:@[^/]*)?(?:/.*)?$")
+# A hub file's description as the loader records it: "owner/repo[@rev][/file]".
+_HUB_FILE = re.compile(r"^([^/@]+/[^/@]+)(?:@[^/]*)?(?:/.*)?$")
 
 
 def hub_repo_id(source: Optional[str]) -> Optional[str]:
     """The hub repo id in a source description, or ``None`` for local paths and blanks.
 
     ``"yangjiange/STP"``, ``"yangjiange/STP@main/stp_vitb_encoder.pth"`` and
-    ``"hf-hub:yangjiange/STP@main"`` all give ``"yangjiange/STP"``.
+    ``"hf-hub:yangjiange/STP@main"`` all give ``"yangjiange/STP"``. Specs go through
+    :func:`stp_hub.sources.parse_source`, so a path or ``hf-hub:`` reads as it does everywhere.
     """
     if source is None:
         return None
     s = str(source).strip()
     if not s:
         return None
-    if s.startswith(HF_HUB_PREFIX):
-        s = s[len(HF_HUB_PREFIX):]
-    elif s.startswith(("/", ".", "~", "\\")) or "\\" in s or re.match(r"^[A-Za-z]:", s) or Path(s).exists():
+    try:
+        parsed = parse_source(s) if s.startswith(HF_HUB_PREFIX) or Path(s).expanduser().exists() else None
+    except InvalidSourceError:
         return None
-    m = _REPO_ID.match(s)
-    return f"{m.group(1)}/{m.group(2)}" if m else None
+    if isinstance(parsed, HubRepoSource):
+        return parsed.repo_id
+    if isinstance(parsed, (FileSource, FolderSource)) or s.startswith(("/", ".", "~", "\\")) or "\\" in s \
+            or re.match(r"^[A-Za-z]:", s):
+        return None  # a local path: never published in a card
+    m = _HUB_FILE.match(s)
+    return m.group(1) if m and is_hub_repo_id(m.group(1)) else None
 
 
 def _published_repo(variant_name: str) -> Optional[str]:

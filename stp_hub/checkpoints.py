@@ -21,17 +21,14 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
 
-from ._atomic import atomic_path, atomic_write_bytes
 from .errors import CheckpointError
 from .layout import (describe_problems, encoder_layout, full_layout, infer_arch, layout_problems,
                      sincos_pos_table, split_encoder, strip_wrapper_prefixes)
 from .registry import ArchConfig, DataConfig, DecoderConfig
+from .serialization import CONFIG_NAME, FORMAT_VERSION, WEIGHTS_NAME  # noqa: F401 -- defined once, there
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-CONFIG_NAME = "config.json"
-WEIGHTS_NAME = "model.safetensors"
-FORMAT_VERSION = 1
 #: ``pos_embed`` must equal the fixed formula to this tolerance; a learned table means the
 #: file is not an STP/MAE-style checkpoint (a supervised timm ViT, say).
 POS_EMBED_ATOL = 1e-5
@@ -338,50 +335,6 @@ def check_full_layout(ckpt: Checkpoint, arch: ArchConfig, dec: DecoderConfig = D
 
 
 # ---------------------------------------------------------------------------- writing
-def save_safetensors_atomic(sd: Mapping[str, torch.Tensor], path: Path,
-                            metadata: Optional[Mapping[str, str]] = None) -> None:
-    from safetensors.torch import save_file
-
-    with atomic_path(path) as tmp:
-        save_file({k: v.detach().contiguous() for k, v in sd.items()}, str(tmp), metadata=dict(metadata or {}))
-
-
-def safetensors_metadata(arch: ArchConfig, data_config: DataConfig, **extra: Any) -> Dict[str, str]:
-    meta = {"format": "pt", "stp_hub_format": str(FORMAT_VERSION), "layout": "encoder",
-            "arch": json.dumps(arch.to_dict()), "data_config": json.dumps(data_config.to_dict())}
-    meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()})
-    return meta
-
-
-def stp_hub_config(arch: ArchConfig, data_config: DataConfig, *, name: Optional[str],
-                   timm_name: Optional[str], source: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
-    """``config.json`` of stp_hub's format; the top-level keys also satisfy timm's hf-hub loader."""
-    return {
-        "architecture": timm_name or "stp_vit_base_patch16",
-        "num_classes": 0,
-        "num_features": arch.embed_dim,
-        "global_pool": "token",
-        "pretrained_cfg": {**data_config.to_timm(), "input_size": list(data_config.to_timm()["input_size"]),
-                           "num_classes": 0, "license": "apache-2.0"},
-        "stp_hub": {
-            "format_version": FORMAT_VERSION,
-            "model_name": name,
-            "arch": arch.to_dict(),
-            "data_config": data_config.to_dict(),
-            "source": dict(source or {}),
-        },
-    }
-
-
-def write_stp_hub_dir(sd: Mapping[str, torch.Tensor], out_dir: PathLike, config: Mapping[str, Any],
-                      metadata: Mapping[str, str], card: Optional[str] = None) -> Path:
-    """Write ``config.json`` + ``model.safetensors`` (+ ``README.md``), each atomically."""
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out} exists and is not a directory")
-    out.mkdir(parents=True, exist_ok=True)
-    save_safetensors_atomic(sd, out / WEIGHTS_NAME, metadata)
-    atomic_write_bytes(out / CONFIG_NAME, (json.dumps(config, indent=2) + "\n").encode())
-    if card is not None:
-        atomic_write_bytes(out / "README.md", card.encode())
-    return out
+# The write side lives in ``serialization`` (below the model); these names stay importable here.
+from .serialization import (save_safetensors_atomic, safetensors_metadata, stp_hub_config,  # noqa: E402,F401
+                            write_stp_hub_dir)

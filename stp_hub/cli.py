@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence
 
 from ._atomic import atomic_write_bytes
+from .sources import parse_source
 from .io.images import IMAGE_EXTENSIONS, find_images  # noqa: F401  (the one list and finder; names kept here)
 
 OUT_FORMATS = (".npy", ".safetensors", ".pt")
@@ -105,12 +106,13 @@ def cmd_extract(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
         raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
     files = find_images(args.inputs)
+    source = parse_source(args.model)  # a bad model spec fails here, before the torch import
     import torch  # only now: argument and input errors above are reported without the torch import
 
     from .loader import load_stp
     from .transforms import load_image
 
-    enc = load_stp(args.model, device=args.device, dtype=args.dtype, **_load_kwargs(args))
+    enc = load_stp(source, device=args.device, dtype=args.dtype, **_load_kwargs(args))
 
     from tqdm.auto import tqdm
 
@@ -134,9 +136,10 @@ def cmd_extract(args: argparse.Namespace) -> int:
 
 
 def cmd_convert(args: argparse.Namespace) -> int:
+    source = parse_source(args.src)  # a bad spec fails before the torch import
     from .loader import convert
 
-    dst = convert(args.src, args.dst, overwrite=args.force, **_load_kwargs(args))
+    dst = convert(source, args.dst, overwrite=args.force, **_load_kwargs(args))
     print(f"wrote stp_hub format to {dst} (config.json + model.safetensors)")
     return 0
 
@@ -151,6 +154,7 @@ def cmd_attention(args: argparse.Namespace) -> int:
         raise CLIError(f"--alpha must be in [0, 1], got {args.alpha}")
     if not Path(args.image).is_file():
         raise CLIError(f"image {args.image!r} does not exist")
+    source = parse_source(args.model)
     import io  # only now: argument errors above are reported without the torch import
 
     from .attention import attention_picture
@@ -158,7 +162,7 @@ def cmd_attention(args: argparse.Namespace) -> int:
     from .transforms import load_image
 
     image = load_image(args.image)
-    enc = load_stp(args.model, device=args.device, dtype=args.dtype, **_load_kwargs(args))
+    enc = load_stp(source, device=args.device, dtype=args.dtype, **_load_kwargs(args))
     picture = attention_picture(enc, image, alpha=args.alpha)
     buf = io.BytesIO()
     picture.save(buf, format=fmt)
@@ -169,6 +173,7 @@ def cmd_attention(args: argparse.Namespace) -> int:
 
 def cmd_export_onnx(args: argparse.Namespace) -> int:
     out = checked_out_path(args.out, (".onnx",), args.force)
+    parse_source(args.name)  # a bad spec fails before the torch import
     from .export import export_onnx  # torch and the exporter only now
 
     res = export_onnx(args.name, out, dynamic_batch=args.dynamic_batch, opset=args.opset,

@@ -33,3 +33,39 @@ class WeightsUnavailableError(STPHubError, FileNotFoundError):
 
 class DownloadVerificationError(CheckpointError):
     """A downloaded file whose content does not match the hash the hub announced."""
+
+
+class InvalidSourceError(STPHubError, ValueError):
+    """A model spec that is malformed: empty, ``hf-hub:`` without a repo, an invalid repo id."""
+
+
+class SourceNotFoundError(CheckpointError, FileNotFoundError):
+    """A spec that looks like a path (a weight-file suffix, a separator, ``~``) but names nothing.
+
+    It stays a :class:`CheckpointError` (what a missing path raised before) and is also the
+    ``FileNotFoundError`` a generic handler would catch.
+    """
+
+
+class UnsafeCheckpointError(CheckpointError):
+    """A pickle that references a global outside the allow-list: refused, never run."""
+
+
+class InvalidInputError(STPHubError, ValueError):
+    """An image, array, tensor or argument that has no single documented reading."""
+
+
+class InvalidInputTypeError(STPHubError, TypeError):
+    """An input of a type stp_hub does not read (a path where an image is expected, a dict, ...)."""
+
+
+class DataFileError(STPHubError, ValueError):
+    """A data file (image, episode, video, cache shard) that is unreadable or not what it claims."""
+
+
+class OutputBusyError(STPHubError, FileExistsError):
+    """Another process is writing the same output right now; one writer wins, the other stops."""
+
+
+class DeviceUnavailableError(STPHubError, RuntimeError):
+    """A device that this machine does not have (``cuda`` without CUDA, ``cuda:3`` of two GPUs)."""

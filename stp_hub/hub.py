@@ -10,28 +10,28 @@ nothing about tensors; ``checkpoints`` writes the files it hands out slots for.
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import os
 import re
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence, Tuple, Union
+from typing import Callable, Dict, List, Optional, Sequence, Tuple, TypeVar, Union
 
 from ._atomic import atomic_write_bytes
-from .errors import DownloadVerificationError, WeightsUnavailableError
+from .errors import CheckpointError, DownloadVerificationError, WeightsUnavailableError
 from .registry import ENV_REPO_ID, ENV_REVISION, HubSource
+from .store import ENV_VERIFY, ContentStore, sha256_file, stat_key
 
 logger = logging.getLogger(__name__)
 
 ENV_CACHE = "STP_HUB_CACHE"
-#: ``STP_HUB_VERIFY=full`` re-hashes cached conversions on every load instead of only when
-#: their size or modification time changed.
-ENV_VERIFY = "STP_HUB_VERIFY"
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
-_HASH_CHUNK = 8 << 20
+T = TypeVar("T")
+__all__ = ["ResolvedFile", "ConvertedCache", "ENV_CACHE", "ENV_VERIFY", "fetch_published", "fetch_repo_files",
+           "verify_download", "use_verified", "refetch", "local_identity", "content_sha256", "sha256_file",
+           "stp_cache_dir", "hub_blob_etag"]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -84,20 +84,7 @@ def hf_cache_location(cache_dir: Optional[PathLike] = None) -> str:
 _memo_lock = threading.Lock()
 
 
-def _stat_key(path: Path) -> str:
-    st = path.stat()
-    return f"{st.st_size}:{st.st_mtime_ns}:{st.st_ino}"
-
-
-def sha256_file(path: PathLike) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while True:
-            chunk = f.read(_HASH_CHUNK)
-            if not chunk:
-                break
-            h.update(chunk)
-    return h.hexdigest()
+_stat_key = stat_key  # the memo below keys on the same stat as the store
 
 
 def content_sha256(path: PathLike, cache_dir: Optional[PathLike] = None) -> str:
@@ -151,7 +138,7 @@ def hub_blob_etag(path: Path) -> Optional[str]:
 # ---------------------------------------------------------------------------- hub downloads
 def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
                     local_files_only: Optional[bool] = None, token: Union[str, bool, None] = None,
-                    what: str = "the pretrained weights") -> ResolvedFile:
+                    what: str = "the pretrained weights", force_download: bool = False) -> ResolvedFile:
     """Download (or find cached) the first available file of ``source.filenames``.
 
     The encoder-only file is tried first and the full file is the fallback, online and
@@ -167,7 +154,8 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
     for filename in source.filenames:
         try:
             path = hf_hub_download(source.repo_id, filename, revision=source.revision, cache_dir=cache_dir,
-                                   local_files_only=cache_only, token=token)
+                                   local_files_only=cache_only, token=token,
+                                   force_download=force_download and not cache_only)
         except LocalEntryNotFoundError:
             if offline or cache_only:
                 tried.append((filename, "not in the local cache"))
@@ -225,7 +213,8 @@ def unavailable_paragraph(source: HubSource, tried: Sequence[Tuple[str, str]], o
 
 def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Optional[str] = None,
                      cache_dir: Optional[PathLike] = None, local_files_only: Optional[bool] = None,
-                     token: Union[str, bool, None] = None, optional: Sequence[str] = ()) -> Dict[str, Path]:
+                     token: Union[str, bool, None] = None, optional: Sequence[str] = (),
+                     force_download: bool = False) -> Dict[str, Path]:
     """Download a set of files of one repo (``hf-hub:owner/repo`` sources); all or nothing."""
     from huggingface_hub import hf_hub_download
     from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
@@ -235,7 +224,8 @@ def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Option
     for name in list(filenames) + list(optional):
         try:
             out[name] = Path(hf_hub_download(repo_id, name, revision=source.revision, cache_dir=cache_dir,
-                                             local_files_only=bool(local_files_only), token=token))
+                                             local_files_only=bool(local_files_only), token=token,
+                                             force_download=force_download and not local_files_only))
         except LocalEntryNotFoundError:
             if name in optional:
                 continue
@@ -254,94 +244,107 @@ def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Option
     return out
 
 
-def verify_download(rf: ResolvedFile) -> None:
+def verify_download(rf: ResolvedFile) -> bool:
     """Check a hub file's content against its ETag when the ETag is a sha256 (LFS files).
 
-    huggingface_hub checks the size but not the content; a corrupt or substituted file is
-    evicted from the cache here so that the next call downloads it afresh.
+    Returns whether the content was checked. huggingface_hub checks the size but not the
+    content. A mismatch raises
+    :class:`DownloadVerificationError`; :func:`use_verified` then fetches the file again
+    through huggingface_hub (``force_download=True``): stp_hub never edits that cache itself.
     """
     if not rf.from_hub or not rf.identity.startswith("etag:"):
-        return
+        return False
     etag = rf.identity.split(":", 1)[1]
     if not _SHA256.match(etag):
-        return
-    actual = content_sha256(rf.path)
+        return False
+    actual = sha256_file(rf.path)  # not memoised: a re-fetched blob may keep its stat
     if actual != etag:
-        evict_hub_file(rf)
         raise DownloadVerificationError(
             f"the downloaded {rf.describe()} is corrupt: its sha256 is {actual[:16]}..., but the hub announced "
-            f"{etag[:16]}.... The bad copy was removed from the cache; run again to download it afresh."
-        )
+            f"{etag[:16]}...")
+    return True
 
 
-def evict_hub_file(rf: ResolvedFile) -> None:
-    """Remove a file (snapshot link and blob) from the Hugging Face cache."""
-    real = Path(os.path.realpath(rf.path))
-    for p in {rf.path, real}:
+def refetch(rf: ResolvedFile, *, cache_dir: Optional[PathLike] = None, token: Union[str, bool, None] = None,
+            local_files_only: Optional[bool] = None) -> ResolvedFile:
+    """Download ``rf`` again with ``force_download=True`` (huggingface_hub replaces its cached copy)."""
+    from huggingface_hub import hf_hub_download
+    from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
+
+    if hf_offline(local_files_only):
+        raise DownloadVerificationError(
+            f"The cached copy of {rf.describe()} is bad, and downloading is switched off (HF_HUB_OFFLINE=1 or "
+            "local_files_only=True), so it cannot be fetched again. Run once with network access: stp_hub "
+            "then downloads it afresh (force_download=True).")
+    try:
+        path = Path(hf_hub_download(rf.repo_id, rf.filename, revision=rf.revision, cache_dir=cache_dir,
+                                    token=token, force_download=True))
+    except (LocalEntryNotFoundError, HfHubHTTPError) as e:
+        raise WeightsUnavailableError(f"{rf.describe()} is bad in the cache and downloading it again failed: "
+                                      f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+    etag = hub_blob_etag(path)
+    return replace(rf, path=path, identity=f"etag:{etag}" if etag else f"sha256:{sha256_file(path)}")
+
+
+def use_verified(rf: ResolvedFile, use: Callable[[ResolvedFile], T], *, cache_dir: Optional[PathLike] = None,
+                 token: Union[str, bool, None] = None, local_files_only: Optional[bool] = None) -> T:
+    """``use(rf)`` on a verified file; a hub file that fails verification or ``use`` is fetched once more.
+
+    ``use`` raises :class:`CheckpointError` for content it cannot read; that counts as a bad
+    download only where the hash could not be checked (a verified file is what the hub holds,
+    so the error is the caller's to see, and nothing is fetched again). The second failure is
+    final and says that the file was downloaded twice, so the server (or a proxy) is at fault.
+    """
+    try:
+        verified = verify_download(rf)
+    except DownloadVerificationError as e:
+        first: CheckpointError = e
+    else:
         try:
-            os.unlink(p)
-        except OSError:
-            pass
-    logger.warning("removed %s from the Hugging Face cache", rf.describe())
+            return use(rf)
+        except CheckpointError as e:
+            if verified or not rf.from_hub:
+                raise
+            first = e
+    logger.warning("%s; downloading it again (force_download=True)", first)
+    try:
+        fresh = refetch(rf, cache_dir=cache_dir, token=token, local_files_only=local_files_only)
+    except DownloadVerificationError as offline:
+        raise DownloadVerificationError(f"{first}. {offline}") from None
+    try:
+        verify_download(fresh)
+        return use(fresh)
+    except CheckpointError as second:
+        raise type(second)(f"{second}. stp_hub downloaded it again (force_download=True) and it is still "
+                           "corrupt: the hub or a proxy serves bad bytes. Retry later, or load a local copy you "
+                           "trust, e.g. load_stp('/path/to/stp_vitb_encoder.pth').") from None
 
 
 # ---------------------------------------------------------------------------- converted cache
 class ConvertedCache:
     """Safetensors copies of published ``.pth`` encoders, keyed by the source's identity.
 
-    Each entry is ``converted/<key>/model.safetensors`` plus ``entry.json`` with the file's
-    sha256 and size. An entry is verified before it is handed out: size always, the content
-    hash whenever the file's stat changed since it was last verified (every time with
-    ``STP_HUB_VERIFY=full``). A bad entry is deleted, never served.
+    A :class:`~stp_hub.store.ContentStore` under ``<stp cache>/converted``: each entry holds
+    ``model.safetensors`` with its recorded sha256 and size, verified before it is handed out
+    (a bad entry is deleted, never served; a good one is never deleted for being unwanted).
     """
 
     FILE = "model.safetensors"
-    ENTRY = "entry.json"
 
     def __init__(self, root: Optional[PathLike] = None) -> None:
         self.root = stp_cache_dir(root) / "converted"
-
-    def _dir(self, identity: str) -> Path:
-        return self.root / hashlib.sha256(identity.encode()).hexdigest()[:32]
+        self.store = ContentStore(self.root)
 
     def slot(self, identity: str) -> Path:
         """Where a new conversion should be written (then call :meth:`commit`)."""
-        return self._dir(identity) / self.FILE
+        return self.store.slot(identity, self.FILE)
 
     def lookup(self, identity: str) -> Optional[Path]:
-        d = self._dir(identity)
-        path, entry_file = d / self.FILE, d / self.ENTRY
-        entry = _read_json(entry_file)
-        if not path.is_file() or entry.get("identity") != identity:
-            return None
-        try:
-            if path.stat().st_size != entry.get("size"):
-                raise ValueError("size changed")
-            full = os.environ.get(ENV_VERIFY, "").lower() == "full"
-            if full or entry.get("verified_stat") != _stat_key(path):
-                if sha256_file(path) != entry.get("sha256"):
-                    raise ValueError("content hash changed")
-                entry["verified_stat"] = _stat_key(path)
-                _write_json_atomic(entry_file, entry)
-        except (OSError, ValueError) as e:
-            logger.warning("discarding the corrupt cached conversion %s (%s); it will be rebuilt", path, e)
-            self.discard(identity)
-            return None
-        return path
+        return self.store.get(identity, self.FILE)
 
     def commit(self, identity: str, source: str) -> Path:
         """Record a freshly written :meth:`slot` file (hash + size) so later loads trust it."""
-        d = self._dir(identity)
-        path = d / self.FILE
-        entry = {"identity": identity, "source": source, "size": path.stat().st_size,
-                 "sha256": sha256_file(path), "verified_stat": _stat_key(path)}
-        _write_json_atomic(d / self.ENTRY, entry)
-        return path
+        return self.store.commit(identity, self.FILE, {"source": source})
 
     def discard(self, identity: str) -> None:
-        d = self._dir(identity)
-        for name in (self.ENTRY, self.FILE):
-            try:
-                (d / name).unlink()
-            except OSError:
-                pass
+        self.store.discard(identity)

@@ -1,8 +1,9 @@
 """timm registry entries for STP: ``stp_vit_small_patch16``, ``stp_vit_base_patch16``, ``stp_vit_large_patch16``.
 
-``import stp_hub`` registers these as soon as timm is imported (see ``stp_hub/__init__.py``), so
+Importing this module registers them (``stp_hub.register_timm()`` does the same); ``import stp_hub``
+alone never imports timm. Then
 
->>> import stp_hub, timm
+>>> import timm, stp_hub.timm_models
 >>> m = timm.create_model("stp_vit_base_patch16", pretrained=True, num_classes=0)
 >>> cfg = timm.data.resolve_data_config({}, model=m)      # 224, squash, bicubic, ImageNet mean/std
 >>> t = timm.data.create_transform(**cfg)
@@ -24,8 +25,12 @@ Decisions:
   ``frozen=False`` to fine-tune a feature extractor.
 * ``drop_path_rate`` (stochastic depth, linearly increasing over blocks as in timm/MAE) and
   ``drop_rate`` (head dropout) are supported for fine-tuning; ``img_size`` must be the
-  architecture's (any multiple of 16 works at run time anyway); ``features_only`` is not
-  supported: use ``forward_intermediates`` or ``forward_feature_map``.
+  architecture's (any multiple of 16 works at run time anyway).
+* The model is built through timm's own ``build_model_with_cfg``, so ``features_only=True``
+  (with ``out_indices``, default the last 3 blocks, as timm's ViTs) gives timm's
+  ``FeatureGetterNet`` over ``forward_intermediates``: NCHW maps of ``embed_dim`` channels at
+  stride 16. timm's weight loader is never used (``pretrained=False`` is passed to the builder;
+  the weights come from stp_hub's loading pipeline while the model is built).
 * Weight sources, from the resolved pretrained cfg: ``file`` (a local checkpoint or folder,
   also ``local-dir:``), ``hf-hub:owner/repo`` names (stp_hub's format), otherwise the
   published repo (``hf_hub_id``, default ``yangjiange/STP``, overridable like ``load_stp``'s
@@ -37,11 +42,19 @@ Decisions:
 from __future__ import annotations
 
 import os
+from functools import partial
 from typing import Any, Dict, Optional, Tuple
 
-from timm.models import generate_default_cfgs, register_model
+try:
+    from timm.models import build_model_with_cfg, generate_default_cfgs, register_model
+except ModuleNotFoundError as e:  # timm is the optional [timm] extra
+    if e.name != "timm":
+        raise
+    raise ModuleNotFoundError("stp_hub's timm entry points need timm, an optional extra: "
+                              "pip install 'stp-hub[timm]' (or pip install timm)", name="timm") from None
 
 from .registry import ModelVariant, get_variant
+from .sources import HF_HUB_PREFIX, Source, parse_source
 
 __all__ = ["stp_vit_small_patch16", "stp_vit_base_patch16", "stp_vit_large_patch16", "TIMM_TO_VARIANT"]
 
@@ -77,46 +90,55 @@ default_cfgs = generate_default_cfgs({name: _cfg(get_variant(v)) for name, v in 
 _SUPPORTED_POOL = ("token", None)
 
 
-def _weights_source(cfg: Any, variant: ModelVariant) -> Tuple[str, Dict[str, Any]]:
-    """What to hand ``load_stp`` for a resolved pretrained cfg: ``(name_or_path, kwargs)``."""
+def _weights_source(cfg: Any, variant: ModelVariant) -> Tuple[Source, Dict[str, Any]]:
+    """What to hand the loading pipeline for a resolved pretrained cfg: ``(source, kwargs)``."""
     if cfg.url or cfg.state_dict:
         raise ValueError(f"{variant.timm_name}: pretrained_cfg 'url'/'state_dict' are not supported; give a local "
                          "checkpoint with pretrained_cfg_overlay=dict(file='/path/to/stp_vitb_encoder.pth')")
     if cfg.file:
-        return os.fspath(cfg.file), {}
-    if not cfg.hf_hub_id:  # an architecture without published weights: load_stp says so clearly
-        return variant.name, {}
-    repo, _, revision = str(cfg.hf_hub_id).partition("@")
+        return parse_source(os.fspath(cfg.file)), {}
+    if not cfg.hf_hub_id:  # an architecture without published weights: the loader says so clearly
+        return parse_source(variant.name), {}
     if cfg.source == "hf-hub":  # timm.create_model("hf-hub:owner/repo"): a repo in stp_hub's format
-        return "hf-hub:" + cfg.hf_hub_id, {}
+        return parse_source(HF_HUB_PREFIX + str(cfg.hf_hub_id)), {}
+    repo, _, revision = str(cfg.hf_hub_id).partition("@")
     published = variant.source.filenames if variant.source else ()
     if cfg.hf_hub_filename and cfg.hf_hub_filename not in published:
         raise ValueError(f"{variant.timm_name}: hf_hub_filename {cfg.hf_hub_filename!r} is not one of the published "
                          f"files {list(published)}; download it and pass pretrained_cfg_overlay=dict(file=path)")
     kwargs: Dict[str, Any] = {"revision": revision or None}
     if variant.source is None or repo != variant.source.repo_id:
-        kwargs["repo_id"] = repo  # else leave it to load_stp (STP_HUB_REPO_ID may override)
-    return variant.name, kwargs
+        kwargs["repo_id"] = repo  # else leave it to the loader (STP_HUB_REPO_ID may override)
+    return parse_source(variant.name), kwargs
 
 
 def _create(timm_name: str, pretrained: bool = False, *, pretrained_cfg: Any = None,
-            pretrained_cfg_overlay: Optional[Dict[str, Any]] = None, cache_dir: Any = None,
-            num_classes: int = 0, frozen: Optional[bool] = None, drop_rate: float = 0.0,
-            drop_path_rate: float = 0.0, global_pool: Optional[str] = None, in_chans: int = 3,
-            img_size: Any = None, dynamic_img_size: bool = True, device: Any = None, dtype: Any = None,
-            pretrained_model_args: Optional[Dict[str, Any]] = None, **kwargs: Any):
+            pretrained_cfg_overlay: Optional[Dict[str, Any]] = None, cache_dir: Any = None, **kwargs: Any):
+    """timm's builder over :func:`_build` (``features_only`` wrapping, ``pretrained_cfg`` on the model)."""
     from timm.models import resolve_pretrained_cfg
 
+    cfg = resolve_pretrained_cfg(timm_name, pretrained_cfg=pretrained_cfg,
+                                 pretrained_cfg_overlay=pretrained_cfg_overlay)
+    if kwargs.get("features_only"):  # timm's ViTs: the last three blocks
+        kwargs.setdefault("out_indices", min(3, get_variant(TIMM_TO_VARIANT[timm_name]).arch.depth))
+    # pretrained=False: timm's weight loader never runs; _build loads through stp_hub's pipeline
+    return build_model_with_cfg(partial(_build, timm_name, pretrained, cfg, cache_dir), timm_name, pretrained=False,
+                                pretrained_cfg=cfg, feature_cfg=dict(feature_cls="getter"), **kwargs)
+
+
+def _build(timm_name: str, pretrained: bool, cfg: Any, cache_dir: Any, *, num_classes: int = 0,
+           frozen: Optional[bool] = None, drop_rate: float = 0.0, drop_path_rate: float = 0.0,
+           global_pool: Optional[str] = None, in_chans: int = 3, img_size: Any = None,
+           dynamic_img_size: bool = True, device: Any = None, dtype: Any = None,
+           pretrained_model_args: Optional[Dict[str, Any]] = None, **kwargs: Any):
     from .encoder import build_encoder, resolve_dtype
-    from .loader import load_stp
+    from .weights import load_weights
 
     variant = get_variant(TIMM_TO_VARIANT[timm_name])
-    if kwargs.pop("features_only", False):
-        raise ValueError(f"{timm_name} does not support features_only=True; use model.forward_intermediates(x, "
-                         "indices=...) or model.forward_feature_map(x) for per-block or spatial features")
     if kwargs:
         raise TypeError(f"{timm_name}() got unsupported arguments {sorted(kwargs)}; supported: num_classes, frozen, "
-                        "drop_rate, drop_path_rate, global_pool='token', device, dtype, cache_dir")
+                        "drop_rate, drop_path_rate, global_pool='token', features_only, out_indices, device, dtype, "
+                        "cache_dir")
     if global_pool not in _SUPPORTED_POOL:
         raise ValueError(f"{timm_name}: global_pool={global_pool!r} is not supported; STP's feature is the [CLS] "
                          "token ('token'); use forward_tokens / forward_feature_map for other poolings")
@@ -133,16 +155,16 @@ def _create(timm_name: str, pretrained: bool = False, *, pretrained_cfg: Any = N
     if num_classes < 0:
         raise ValueError(f"num_classes must be >= 0, got {num_classes}")
 
-    cfg = resolve_pretrained_cfg(timm_name, pretrained_cfg=pretrained_cfg,
-                                 pretrained_cfg_overlay=pretrained_cfg_overlay)
     if pretrained:
         source, load_kwargs = _weights_source(cfg, variant)
-        enc = load_stp(source, cache_dir=cache_dir, **load_kwargs)
+        w = load_weights(source, cache_dir=cache_dir, **load_kwargs)
         # hf-hub:/local-dir: name a saved model whose own config holds the architecture (its
         # "architecture" key only picks this entry point); a named architecture must match.
-        if enc.arch != variant.arch and cfg.source not in ("hf-hub", "local-dir"):
+        if w.arch != variant.arch and cfg.source not in ("hf-hub", "local-dir"):
             raise ValueError(f"{timm_name} is {variant.name} ({variant.arch}), but the weights at {source} are "
-                             f"{enc.arch}; use the matching timm name or stp_hub.load_stp({source!r})")
+                             f"{w.arch}; use the matching timm name or stp_hub.load_stp({str(source)!r})")
+        enc = build_encoder(w.arch, w.state_dict, data_config=w.data_config, name=w.name)
+        enc.source_info = w.source_info
     else:
         enc = build_encoder(variant.arch, data_config=variant.data, name=variant.name)
     if num_classes:
@@ -163,8 +185,9 @@ def _create(timm_name: str, pretrained: bool = False, *, pretrained_cfg: Any = N
         enc.unfreeze()
     if device is not None or dtype is not None:
         enc.to(device=device, dtype=resolve_dtype(dtype))
-    enc.pretrained_cfg = cfg.to_dict()
-    enc.default_cfg = enc.pretrained_cfg  # timm's legacy name
+    # what timm's FeatureGetterNet reads: one entry per block, embed_dim channels at the patch stride
+    enc.feature_info = [dict(module=f"blocks.{i}", num_chs=enc.arch.embed_dim, reduction=enc.arch.patch_size)
+                        for i in range(enc.arch.depth)]
     return enc
 
 

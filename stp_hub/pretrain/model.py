@@ -27,7 +27,6 @@ import os
 import warnings
 from dataclasses import dataclass
 from functools import partial
-from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Sequence, Set, Tuple, Union
 
 import torch
@@ -41,7 +40,8 @@ from ..errors import CheckpointError, NoPretrainedWeightsError
 from ..layout import (Shape, describe_problems, encoder_layout, full_layout, infer_arch,
                       is_encoder_key, layout_problems, sincos_pos_table, split_encoder, strip_wrapper_prefixes)
 from ..optim import param_groups as _param_groups
-from ..registry import FULL_FILE, ArchConfig, DecoderConfig, get_variant, is_registered, resolve_source
+from ..registry import FULL_FILE, ArchConfig, DecoderConfig, get_variant, resolve_source
+from ..sources import FileSource, FolderSource, HubRepoSource, RegistrySource, parse_source
 from ..vit import Attention, Block, Mlp
 from .masking import masked_mse, num_kept, pixel_target, random_masking
 
@@ -564,34 +564,33 @@ def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str
                          "fresh decoders), not both")
     ckpt: Optional[Checkpoint] = None
     info: Dict[str, Any] = {"source": None}
-    spec = os.fspath(source) if source is not None else None
-    if spec is not None and is_registered(spec):
-        variant = get_variant(spec)
+    src = parse_source(source) if source is not None else None  # a bad spec fails here, clearly
+    if isinstance(src, RegistrySource):
+        variant = get_variant(src.name)
         arch_cfg, dec_default = variant.arch, variant.decoder
         try:
-            src = dataclasses.replace(resolve_source(variant, repo_id=repo_id, revision=revision),
-                                      filenames=(FULL_FILE,))
+            published = dataclasses.replace(resolve_source(variant, repo_id=repo_id or src.repo_id,
+                                                           revision=revision), filenames=(FULL_FILE,))
         except NoPretrainedWeightsError:
             raise NoPretrainedWeightsError(
-                f"{spec!r} has no published pre-training weights. Start from scratch with "
-                f"load_pretrain_model(None, arch={spec!r}), or from an encoder with init_encoder=PATH.") from None
-        from ..hub import fetch_published, verify_download
+                f"{src.name!r} has no published pre-training weights. Start from scratch with "
+                f"load_pretrain_model(None, arch={src.name!r}), or from an encoder with init_encoder=PATH.") from None
+        from ..hub import fetch_published, use_verified
 
-        rf = fetch_published(src, cache_dir=cache_dir, local_files_only=local_files_only, token=token,
-                             what=f"the pre-training weights (encoder + decoders) of {spec!r}")
-        verify_download(rf)
-        ckpt = read_checkpoint(rf.path)
+        hub_opts: Dict[str, Any] = {"cache_dir": cache_dir, "local_files_only": local_files_only, "token": token}
+        rf = fetch_published(published, what=f"the pre-training weights (encoder + decoders) of {src.name!r}",
+                             **hub_opts)
+        rf, ckpt = use_verified(rf, lambda f: (f, read_checkpoint(f.path)), **hub_opts)
         info = {"source": rf.describe(), "identity": rf.identity, "file": str(rf.path)}
     else:
         arch_cfg, dec_default = _resolve_arch(arch)
-        if spec is not None:
-            path = Path(spec).expanduser()
-            if not path.exists():
-                if not any(h in spec for h in (".", "/", "\\", "~")):
-                    get_variant(spec)  # an unknown name: UnknownModelError with a did-you-mean hint
-                raise CheckpointError(f"no checkpoint at {spec}: the path does not exist")
-            ckpt = read_checkpoint(path)
-            info = {"source": str(path)}
+        if isinstance(src, HubRepoSource):
+            raise CheckpointError(f"{src} is a hub repo in stp_hub's format, which holds the encoder only; "
+                                  "pre-training needs both decoders: pass a file that has them (stp_vitb.pth, a "
+                                  "training checkpoint), or the encoder alone with init_encoder=...")
+        if src is not None:
+            ckpt = read_checkpoint(src.path)
+            info = {"source": str(src.path)}
     decoder = overrides.pop("decoder", None) or dec_default or DecoderConfig()
     if ckpt is not None:  # check the file before spending seconds on building a ViT-B
         info.update(container=ckpt.container, epoch=ckpt.metadata.get("epoch"))
@@ -613,7 +612,11 @@ def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str
         if isinstance(init_encoder, Mapping):
             where, sd = "the init_encoder state dict", init_encoder
         else:
-            enc_ckpt = read_checkpoint(init_encoder)
+            enc_src = parse_source(init_encoder)
+            if not isinstance(enc_src, (FileSource, FolderSource)):
+                raise ValueError(f"init_encoder= takes a local checkpoint file or folder, got {enc_src}; for the "
+                                 "published weights use load_pretrain_model('vit-b16') (encoder + decoders)")
+            enc_ckpt = read_checkpoint(enc_src.path)
             where, sd = str(enc_ckpt.path), enc_ckpt.state_dict
         model.load_encoder_state_dict(sd, where=where)
         info = {"source": None, "init_encoder": where}

@@ -111,11 +111,14 @@ def test_bad_download_gives_clear_error_and_does_not_poison_the_cache(lie, hub, 
     out = _run(hub, hf_home, cache)
     assert out["rc"] == 3, out
     assert out["error"] in ("DownloadVerificationError", "CheckpointError")
-    assert "corrupt" in out["message"] and "removed from the cache" in out["message"]
+    assert "corrupt" in out["message"] and "downloaded it again (force_download=True)" in out["message"]
     assert "Traceback" not in out["stderr"]
-    # the bad copy is gone: offline, nothing is found (rather than the bad file)
+    # the bad copy was re-fetched through huggingface_hub once (not deleted behind its back)
+    assert sum(p.endswith("/stp_vitb_encoder.pth") for p in _downloads(hub)) == 2, hub.requests
+    # offline, the bad cached copy is refused, never served
     offline = _run(hub, hf_home, cache, offline=True)
-    assert offline["rc"] == 3 and offline["error"] == "WeightsUnavailableError"
+    assert offline["rc"] == 3 and offline["error"] == "DownloadVerificationError", offline
+    assert "corrupt" in offline["message"] and "HF_HUB_OFFLINE" in offline["message"]
     # once the server is fixed, the next online call downloads and loads it
     hub.set_file(REPO, "stp_vitb_encoder.pth", good)
     fixed = _run(hub, hf_home, cache)

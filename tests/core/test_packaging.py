@@ -23,7 +23,9 @@ def test_every_subpackage_is_listed():
 
 
 def test_no_exact_pins_and_lower_bounds_present():
-    deps = _pyproject()["project"]["dependencies"]
+    project = _pyproject()["project"]
+    # every requirement, wherever it is declared (timm is the [timm] extra)
+    deps = project["dependencies"] + [d for extra in project["optional-dependencies"].values() for d in extra]
     for name in ("torch", "timm", "safetensors", "huggingface-hub", "numpy", "pillow", "tqdm", "torchvision"):
         spec = next((d for d in deps if d.split(">")[0].split("=")[0].strip() == name), None)
         assert spec is not None and ">=" in spec and "==" not in spec, (name, spec)

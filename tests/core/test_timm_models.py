@@ -42,21 +42,27 @@ def _run_parallel(*codes: str) -> list:
 
 
 # ---------------------------------------------------------------------------- registration
-def test_registration_is_lazy_and_happens_in_either_import_order():
+def test_registration_is_explicit_and_works_in_either_import_order():
     later, first = _run_parallel(r"""
 import json, sys, time
+hooks = list(sys.meta_path)
 t = time.perf_counter(); import stp_hub; dt = time.perf_counter() - t
 heavy = [m for m in ("timm", "torch") if m in sys.modules]
 import timm
-print(json.dumps({"import_s": dt, "heavy": heavy, "models": timm.list_models("stp_*"),
+before = timm.list_models("stp_*")  # no import hook: importing timm registers nothing
+stp_hub.register_timm()
+stp_hub.register_timm()  # idempotent
+print(json.dumps({"import_s": dt, "heavy": heavy, "before": before, "models": timm.list_models("stp_*"),
                   "pretrained": timm.list_models("stp_*", pretrained=True),
+                  "hook_added": len(sys.meta_path) != len(hooks),
                   "loader": type(timm.__spec__.loader).__name__}))
-""", "import json, timm; import stp_hub; print(json.dumps(timm.list_models('stp_*')))")
+""", "import json, timm; import stp_hub.timm_models; print(json.dumps(timm.list_models('stp_*')))")
     assert later["heavy"] == []  # import stp_hub pulls in neither timm nor torch
+    assert later["before"] == [] and not later["hook_added"]
     assert later["models"] == NAMES
     assert later["pretrained"] == ["stp_vit_base_patch16"]  # the only variant with published weights
     assert later["loader"] != "_RegisterAfterExec"  # timm keeps its real loader
-    assert later["import_s"] < 1.0, later  # measured ~0.05 s; importing timm eagerly costs seconds
+    assert later["import_s"] < 1.0, later  # importing timm eagerly costs seconds
     assert first == NAMES
 
 
@@ -167,9 +173,35 @@ def test_num_classes_head_and_frozen_choices(tiny_variant, tiny_files):
     assert trainable == {"head.weight", "head.bias"}  # a linear probe
 
 
+def test_features_only_goes_through_timms_builder(tiny_variant, tiny_files):
+    from timm.models._features import FeatureGetterNet
+
+    from tests.kit.reference import layer_norm, reference_encoder_tokens
+
+    sd, _, enc_file = tiny_files
+    m = timm.create_model("stp_vit_small_patch16", pretrained=True, features_only=True,
+                          pretrained_cfg_overlay=dict(file=str(enc_file)))
+    assert isinstance(m, FeatureGetterNet)  # timm's own wrapper, built by build_model_with_cfg
+    depth, dim = TINY["depth"], TINY["embed_dim"]
+    default = list(range(depth))[-3:]  # timm's ViTs: the last three blocks (all of them here)
+    assert m.feature_info.channels() == [dim] * len(default) and m.feature_info.reduction() == [16] * len(default)
+    assert m.model.source_info["container"] == "encoder"  # the weights came through stp_hub's loader
+    x = torch.randn(2, 3, 64, 96, generator=torch.Generator().manual_seed(3))
+    with torch.no_grad():
+        maps = m(x)
+        last = timm.create_model("stp_vit_small_patch16", pretrained=True, features_only=True,
+                                 out_indices=(depth - 1,), pretrained_cfg_overlay=dict(file=str(enc_file)))(x)
+    assert [tuple(f.shape) for f in maps] == [(2, dim, 4, 6)] * len(default)
+    # the last block's map, normed, is the independent reference's patch tokens
+    tokens = last[0].flatten(2).transpose(1, 2)
+    ref = reference_encoder_tokens(sd, x, num_heads=TINY["num_heads"])[:, 1:]
+    assert torch.allclose(layer_norm(tokens, sd["norm.weight"], sd["norm.bias"]), ref, atol=1e-5)
+    assert torch.equal(maps[-1], last[0])
+    untrained = timm.create_model("stp_vit_small_patch16", features_only=True, out_indices=2)
+    assert len(untrained(x)) == 2
+
+
 def test_bad_arguments_are_refused_clearly(tiny_variant):
-    with pytest.raises(ValueError, match="features_only"):
-        timm.create_model("stp_vit_small_patch16", features_only=True)
     with pytest.raises(TypeError, match="unsupported arguments"):
         timm.create_model("stp_vit_small_patch16", mlp_ratio=2.0)
     with pytest.raises(ValueError, match="global_pool"):
@@ -198,6 +230,7 @@ def test_create_model_round_trip_vitb_from_loopback_hub(tmp_path):
 import json, sys, time, torch
 t = time.perf_counter(); import stp_hub; import_s = time.perf_counter() - t
 import timm
+stp_hub.register_timm()
 m = timm.create_model("stp_vit_base_patch16", pretrained=True, num_classes=0)
 enc = stp_hub.load_stp("vit-b16")
 cfg = timm.data.resolve_data_config({{}}, model=m)
