@@ -84,6 +84,13 @@ _TRAIN_OPTIONS: List[Any] = [
 ]
 
 
+#: TrainConfig field -> the ``train`` flag that sets it (ConfigError messages name fields).
+_FIELD_FLAGS: Dict[str, str] = {dest: flags[0] for flags, dest, _ in _TRAIN_OPTIONS}
+_FIELD_FLAGS.update(augment="--no-augment", norm_pix_loss="--no-norm-pix-loss",
+                    grad_checkpointing="--grad-checkpointing", tensorboard="--tensorboard", progress="--no-progress",
+                    offline="--offline")
+
+
 def _add_train(sub: Any) -> None:
     p = sub.add_parser("train", help="run STP (post-)pre-training",
                        description="Run STP pre-training (or post-pre-training with --init vit-b16).")
@@ -258,7 +265,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except (ConfigError, UsageError, FileExistsError) as e:
         if os.environ.get("STP_HUB_DEBUG"):
             raise
-        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        text = e.cli_message(_FIELD_FLAGS) if isinstance(e, ConfigError) else str(e)  # fields -> our flags
+        print(f"{PROG}: error: {_one_line(text)}", file=sys.stderr)
         return 2
     except (STPHubError, OSError, ValueError, TypeError, RuntimeError, FloatingPointError) as e:
         if os.environ.get("STP_HUB_DEBUG"):
@@ -268,8 +276,8 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         return code
 
 
-def _one_line(e: BaseException) -> str:
-    return " ".join(str(e).split()) or type(e).__name__
+def _one_line(e: Any) -> str:
+    return " ".join(str(e).split()) or (type(e).__name__ if isinstance(e, BaseException) else "error")
 
 
 if __name__ == "__main__":  # pragma: no cover

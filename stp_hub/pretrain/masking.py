@@ -8,11 +8,12 @@ any device and grid.
 
 from __future__ import annotations
 
-from typing import Optional, Tuple
+from typing import Optional, Sequence, Tuple, Union
 
+import numpy as np
 import torch
 
-__all__ = ["num_kept", "random_masking", "patchify", "unpatchify", "pixel_target", "masked_mse"]
+__all__ = ["num_kept", "random_masking", "mask_noise", "patchify", "unpatchify", "pixel_target", "masked_mse"]
 
 #: Added to the per-patch variance before the square root of ``norm_pix_loss`` (MAE's value).
 NORM_PIX_EPS = 1e-6
@@ -126,3 +127,22 @@ def masked_mse(pred: torch.Tensor, target_imgs: torch.Tensor, mask: torch.Tensor
     # No clamp: a mask without removed patches has no loss (0/0 = NaN) and the model's mask
     # ratios are validated to be in (0, 1), so this cannot happen there; no host sync here.
     return (per_patch * mask).sum() / mask.sum()
+
+
+def mask_noise(seed: int, epoch: int, positions: Sequence[int], num_patches: int,
+               device: Union[str, torch.device, None] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+    """Masking noise ``(noise_current, noise_future)``, each ``(N, L)``, for the given samples.
+
+    Sample ``n``'s rows depend only on ``(seed, epoch, positions[n])`` (its position in the
+    epoch's global order), so they do not depend on the batch split, the process count or
+    where a run was resumed.
+    """
+    rows = []
+    for pos in positions:
+        words = np.random.SeedSequence([int(seed), int(epoch), int(pos), 0x53545020]).generate_state(2, np.uint32)
+        g = torch.Generator().manual_seed(int(words[0]) << 32 | int(words[1]))
+        rows.append(torch.rand(2, num_patches, generator=g))
+    noise = torch.stack(rows, 1)  # (2, N, L)
+    if device is not None:
+        noise = noise.to(device, non_blocking=True)
+    return noise[0], noise[1]

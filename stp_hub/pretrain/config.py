@@ -1,0 +1,257 @@
+"""The configuration of a (post-)pre-training run: :class:`TrainConfig`, its checks, and architecture specs.
+
+Errors name :class:`TrainConfig` fields (``warmup_epochs``), because the library is used
+without the command line; each :class:`ConfigError` records the fields it is about, and
+``stp-pretrain`` prints them as its flags (:meth:`ConfigError.cli_message`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from dataclasses import dataclass
+from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
+
+from ..errors import STPHubError
+from ..registry import ArchConfig, DecoderConfig, get_variant, is_registered, list_models
+
+__all__ = ["TrainConfig", "ConfigError", "resolve_arch", "flag_of", "ARCH_PRESETS", "PRECISIONS",
+           "ATTENTION_MODES", "SAMPLINGS", "DATA_KINDS"]
+
+PRECISIONS = ("bf16", "fp16", "fp32")
+ATTENTION_MODES = ("auto", "fused", "math")
+SAMPLINGS = ("paper", "fixed")
+DATA_KINDS = ("auto", "video", "frames", "egoclip", "demos")
+
+#: Named architectures for smoke runs and tests, besides the registry's ``vit-b16`` etc.:
+#: ``(encoder fields, decoder fields)``; the encoder's ``img_size`` follows ``input_size``.
+#: ``tiny`` uses 8-px patches so that a 64-px frame still has 64 patches (3 visible at 95 %).
+ARCH_PRESETS: Dict[str, Tuple[Dict[str, Any], Dict[str, Any]]] = {
+    "tiny": ({"patch_size": 8, "embed_dim": 64, "depth": 2, "num_heads": 4},
+             {"embed_dim": 32, "depth": 2, "num_heads": 4}),
+}
+
+class ConfigError(STPHubError, ValueError):
+    """A configuration problem found before training starts (the CLI exits with code 2).
+
+    ``fields`` are the :class:`TrainConfig` fields the message names; the message ends with
+    their command-line spelling, and :meth:`cli_message` writes them as flags throughout.
+    """
+
+    def __init__(self, message: str, fields: Sequence[str] = ()) -> None:
+        self.message = message
+        self.fields = tuple(fields)
+        hint = f" (command line: {', '.join(flag_of(f) for f in self.fields)})" if self.fields else ""
+        super().__init__(message + hint)
+
+    def cli_message(self, flags: Optional[Mapping[str, str]] = None) -> str:
+        """The message with each named field written as its flag (``flags`` maps field -> flag)."""
+        out = self.message
+        for f in sorted(self.fields, key=len, reverse=True):  # warmup_epochs before epochs
+            out = re.sub(rf"(?<![\w-]){re.escape(f)}(?![\w-])", (flags or {}).get(f, flag_of(f)), out)
+        return out
+
+
+def flag_of(field: str) -> str:
+    """The ``stp-pretrain train`` flag of a :class:`TrainConfig` field (``warmup_epochs`` -> ``--warmup-epochs``)."""
+    return "--" + field.replace("_", "-")
+
+
+@dataclass
+class TrainConfig:
+    """Everything a run depends on. Plain values only, so it round-trips through JSON and checkpoints.
+
+    ``batch_size`` is per process; ``effective_batch`` (optional) is the global batch
+    ``batch_size * accum_iter * world_size`` and, when given, determines ``batch_size``.
+    ``lr`` (absolute) overrides ``blr``. ``sampling="fixed"`` uses an exact frame
+    ``interval`` for every clip longer than it (post-pre-training on short robot demos);
+    ``"paper"`` is the paper's long/short-clip rule. ``max_steps`` stops early without
+    changing the schedule (which always spans ``epochs``).
+    """
+
+    data: Optional[str] = None
+    out: Optional[str] = None
+    data_kind: str = "auto"
+    data_root: Optional[str] = None
+    arch: str = "vit-b16"
+    decoder: Optional[str] = None
+    epochs: int = 50
+    warmup_epochs: float = 5.0
+    batch_size: Optional[int] = None
+    effective_batch: Optional[int] = None
+    accum_iter: int = 1
+    blr: float = 1.5e-4
+    lr: Optional[float] = None
+    min_lr: float = 0.0
+    weight_decay: float = 0.05
+    betas: Tuple[float, float] = (0.9, 0.95)
+    clip_grad: Optional[float] = None
+    interval: int = 16
+    sampling: str = "paper"
+    input_size: int = 224
+    augment: bool = True
+    mask_ratio_current: float = 0.75
+    mask_ratio_future: float = 0.95
+    loss_weights: Tuple[float, float] = (1.0, 1.0)
+    norm_pix_loss: bool = True
+    temporal_decoder: str = "self-cross"
+    precision: str = "bf16"
+    device: str = "auto"
+    num_workers: int = 8
+    save_every: int = 1000
+    keep_last: Optional[int] = None
+    log_every: int = 10
+    seed: int = 0
+    init: Optional[str] = None
+    init_encoder: Optional[str] = None
+    resume: Optional[str] = None
+    max_steps: Optional[int] = None
+    grad_checkpointing: bool = False
+    attention: str = "auto"
+    tensorboard: Optional[bool] = None
+    progress: bool = True
+    offline: bool = False
+    revision: Optional[str] = None
+
+    DEFAULT_BATCH = 64
+
+    def to_dict(self) -> Dict[str, Any]:
+        d = dataclasses.asdict(self)
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in d.items()}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> "TrainConfig":
+        known = {f.name for f in dataclasses.fields(cls)}
+        kw = {k: v for k, v in d.items() if k in known}
+        for k in ("betas", "loss_weights"):
+            if k in kw and kw[k] is not None:
+                kw[k] = tuple(float(x) for x in kw[k])
+        return cls(**kw)
+
+    def replace(self, **changes: Any) -> "TrainConfig":
+        return dataclasses.replace(self, **changes)
+
+
+    # ------------------------------------------------------------------ checks without I/O
+    def validate(self) -> None:
+        """Raise :class:`ConfigError` for values that cannot work, naming the field and a fix."""
+        def bad(msg: str, *fields: str) -> None:
+            raise ConfigError(msg, fields)
+
+        def positive_int(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool) and v >= 1
+
+        if self.data is None and self.resume is None:
+            bad("no training data: data is not set (a folder of videos, frame folders or demo episodes, "
+                "or an EgoClip .csv)", "data")
+        if self.out is None and self.resume is None:
+            bad("no run directory: out is not set (the folder for checkpoints and logs)", "out")
+        choices: Tuple[Tuple[str, Sequence[str]], ...] = (
+            ("data_kind", DATA_KINDS), ("sampling", SAMPLINGS), ("precision", PRECISIONS),
+            ("attention", ATTENTION_MODES), ("device", ("auto", "cpu", "cuda")))
+        for name, allowed in choices:
+            if getattr(self, name) not in allowed:
+                bad(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}", name)
+        for name in ("epochs", "accum_iter", "input_size", "interval", "save_every", "log_every"):
+            if not positive_int(getattr(self, name)):
+                bad(f"{name} must be a positive integer, got {getattr(self, name)!r}", name)
+        for name in ("batch_size", "effective_batch", "max_steps"):
+            v = getattr(self, name)
+            if v is not None and not positive_int(v):
+                bad(f"{name} must be a positive integer, got {v!r}", name)
+        if self.num_workers < 0:
+            bad(f"num_workers must be >= 0, got {self.num_workers}", "num_workers")
+        if not 0 <= self.warmup_epochs <= self.epochs:
+            bad(f"warmup_epochs ({self.warmup_epochs}) must be between 0 and epochs ({self.epochs})",
+                "warmup_epochs", "epochs")
+        if self.blr <= 0 or (self.lr is not None and self.lr <= 0):
+            bad("the learning rate must be positive (blr / lr)", "blr", "lr")
+        if self.min_lr < 0:
+            bad(f"min_lr must be >= 0, got {self.min_lr}", "min_lr")
+        if self.weight_decay < 0:
+            bad(f"weight_decay must be >= 0, got {self.weight_decay}", "weight_decay")
+        if len(self.betas) != 2 or not all(0 <= b < 1 for b in self.betas):
+            bad(f"betas must be two numbers in [0, 1), got {self.betas}")
+        if self.clip_grad is not None and self.clip_grad <= 0:
+            bad(f"clip_grad must be positive, got {self.clip_grad}", "clip_grad")
+        for name in ("mask_ratio_current", "mask_ratio_future"):
+            r = getattr(self, name)
+            if not 0 < r < 1:
+                bad(f"{name} must be in (0, 1), got {r}", name)
+        if len(self.loss_weights) != 2 or min(self.loss_weights) < 0 or max(self.loss_weights) <= 0:
+            bad(f"loss_weights must be two non-negative numbers, not both 0, got {self.loss_weights}", "loss_weights")
+        if self.init is not None and self.init_encoder is not None:
+            bad("set either init (encoder + decoders, post-pre-training) or init_encoder (encoder only, "
+                "fresh decoders), not both", "init", "init_encoder")
+        if self.keep_last is not None and self.keep_last < 0:
+            bad(f"keep_last must be >= 0, got {self.keep_last}", "keep_last")
+
+
+def _parse_spec(text: str, what: str) -> Dict[str, Any]:
+    """A JSON object or ``key=value[,key=value]`` (values parsed as JSON: numbers, booleans)."""
+    text = text.strip()
+    if text.startswith("{"):
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ConfigError(f"the {what} spec is not valid JSON ({e.msg} at character {e.pos}): {text}") from None
+        if not isinstance(d, dict):
+            raise ConfigError(f"the {what} spec must be a JSON object, got {text}")
+        return d
+    out: Dict[str, Any] = {}
+    for part in filter(None, (p.strip() for p in text.split(","))):
+        key, sep, value = part.partition("=")
+        if not sep:
+            raise ConfigError(f"cannot read {part!r} in the {what} spec {text!r}: expected key=value pairs "
+                              "separated by commas, or a JSON object")
+        try:
+            out[key.strip()] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key.strip()] = value.strip()
+    return out
+
+
+def _build(cls: Any, fields: Mapping[str, Any], what: str) -> Any:
+    known = [f.name for f in dataclasses.fields(cls)]
+    unknown = sorted(set(fields) - set(known))
+    if unknown:
+        raise ConfigError(f"unknown {what} field(s) {', '.join(unknown)}; valid fields: {', '.join(known)}")
+    try:
+        return cls(**fields)
+    except (TypeError, ValueError) as e:
+        raise ConfigError(f"invalid {what}: {e}") from None
+
+
+def resolve_arch(spec: str, decoder_spec: Optional[str] = None,
+                 input_size: int = 224) -> Tuple[ArchConfig, DecoderConfig]:
+    """The ``arch`` / ``decoder`` fields (specs) to configs.
+
+    ``spec`` is a registry name (``vit-b16``: published layout, 224 px table), a preset
+    (:data:`ARCH_PRESETS`, e.g. ``tiny``), or a JSON object / ``key=value`` list of
+    :class:`~stp_hub.registry.ArchConfig` fields (``img_size`` defaults to ``input_size``).
+    ``decoder_spec`` (same syntax, :class:`~stp_hub.registry.DecoderConfig` fields) overrides
+    the decoder, which otherwise is the variant's or preset's (the paper's 512/8/16).
+    """
+    spec = str(spec).strip()
+    dec_fields: Dict[str, Any] = {}
+    if is_registered(spec):
+        v = get_variant(spec)
+        arch, dec_fields = v.arch, dataclasses.asdict(v.decoder)
+    elif spec in ARCH_PRESETS or spec.startswith("{") or "=" in spec:
+        if spec in ARCH_PRESETS:
+            fields, dec_fields = ARCH_PRESETS[spec]
+        else:
+            fields = _parse_spec(spec, "architecture")
+        p = fields.get("patch_size", ArchConfig.patch_size)
+        if "img_size" not in fields and isinstance(p, int) and p > 0 and input_size % p:
+            raise ConfigError(f"input_size {input_size} is not a multiple of the patch size {p}; use e.g. "
+                              f"{max(p, round(input_size / p) * p)}", ("input_size",))
+        arch = _build(ArchConfig, {"img_size": input_size, **fields}, "architecture")
+    else:
+        names = list_models() + sorted(ARCH_PRESETS)
+        raise ConfigError(f"unknown architecture {spec!r}: use one of {', '.join(names)}, or a spec such as "
+                          "'embed_dim=384,depth=12,num_heads=6' or a JSON object of ArchConfig fields")
+    if decoder_spec:
+        dec_fields = {**dec_fields, **_parse_spec(decoder_spec, "decoder")}
+    return arch, _build(DecoderConfig, dec_fields, "decoder")
