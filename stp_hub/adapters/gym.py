@@ -216,6 +216,12 @@ class STPVectorObservation(_HistoryMixin, VectorObservationWrapper):
                  prenormalised: bool = False) -> None:
         if not isinstance(env, VectorEnv):
             raise TypeError("this is a single environment: wrap it with STPObservation(env, encoder, ...)")
+        if env.metadata.get("autoreset_mode") == gymnasium.vector.AutoresetMode.SAME_STEP:
+            raise ValueError("STPVectorObservation needs a vector env whose autoreset_mode is NEXT_STEP or DISABLED "
+                             "(NEXT_STEP is gymnasium's default), but this one uses SAME_STEP (e.g. gym.make_vec('Meta-World/...') "
+                             "defaults to it): build it with autoreset_mode=gymnasium.vector.AutoresetMode.NEXT_STEP, "
+                             "e.g. gym.make_vec(..., vector_kwargs={'autoreset_mode': AutoresetMode.NEXT_STEP}) or "
+                             "stp_hub.evaluation.make_vector_env([make_env] * n)")
         VectorObservationWrapper.__init__(self, env)
         self._layout = _parse_space(env.single_observation_space, keys, proprio_key)
         self.obs_encoder = _obs_encoder(encoder, self._layout, frames, fuse, prenormalised)

@@ -1,0 +1,200 @@
+"""Pixel observations for state-based simulators, in the shape :class:`~stp_hub.adapters.gym.STPObservation` reads.
+
+MetaWorld, Adroit and Franka-Kitchen return a state vector; the paper's policies see a
+rendered camera view plus a slice of that state (the proprioception). :class:`PixelObservation`
+turns such an env into ``Dict(image=(H, W, 3) uint8, proprio=(P,) float32)``, keeps the raw
+state in ``info["state"]`` (scripted experts act on it), and renders with its own
+``mujoco.Renderer`` on the env's ``model``/``data``, so any camera of the model can be used at
+any size whatever the env was built with.
+
+Orientation: MuJoCo renders what a camera sees with the camera's own y axis up. A camera
+whose y axis points down in the world (MetaWorld's ``corner`` cameras, ``xyaxes`` with a
+negative z in the second vector) gives an image rotated by 180 degrees. ``flip="auto"``
+measures that from the camera's pose after the first ``mj_forward`` and rotates such views
+back; ``"rot180"``, ``"ud"`` (rows only) and ``"none"`` force a choice.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
+
+import numpy as np
+
+from .errors import EvaluationError
+from .runtime import prepare_rendering
+
+try:
+    import gymnasium
+    from gymnasium import spaces
+except ImportError as e:  # pragma: no cover - the eval extra brings it
+    raise ImportError('stp_hub.evaluation needs gymnasium: pip install "stp-hub[eval]"') from e
+
+FLIPS = ("auto", "none", "ud", "rot180")
+ProprioSpec = Union[None, slice, Sequence[int], Callable[[Any], np.ndarray]]
+RenderFn = Callable[[gymnasium.Env], np.ndarray]
+
+
+def apply_flip(img: np.ndarray, flip: str) -> np.ndarray:
+    """``"ud"``: reverse the rows; ``"rot180"``: reverse rows and columns; ``"none"``: as is."""
+    if flip == "ud":
+        return np.ascontiguousarray(img[::-1])
+    if flip == "rot180":
+        return np.ascontiguousarray(img[::-1, ::-1])
+    return img
+
+
+def camera_flip(model: Any, data: Any, camera: Union[str, int, None]) -> str:
+    """``"rot180"`` if the camera's up axis (its y axis) points down in the world, else ``"none"``."""
+    import mujoco
+
+    if camera is None or camera == -1:
+        return "none"  # the free camera is always upright
+    cid = camera if isinstance(camera, int) else mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, camera)
+    up = np.asarray(data.cam_xmat[cid]).reshape(3, 3)[:, 1]  # the camera frame's y axis, in world coordinates
+    return "rot180" if up[2] < 0 else "none"
+
+
+def camera_names(model: Any) -> Tuple[str, ...]:
+    import mujoco
+
+    return tuple(mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_CAMERA, i) for i in range(model.ncam))
+
+
+class MujocoCamera:
+    """Renders one camera of a MuJoCo env (``env.unwrapped.model`` / ``.data``) at a fixed size."""
+
+    def __init__(self, camera: Union[str, int, None], size: Tuple[int, int], *, fast: bool = False) -> None:
+        self.camera, self.size, self.fast = camera, (int(size[0]), int(size[1])), bool(fast)
+        self._renderer: Any = None
+        self._model: Any = None
+
+    def check(self, env: gymnasium.Env) -> None:
+        model = env.unwrapped.model
+        if isinstance(self.camera, str) and self.camera not in camera_names(model):
+            raise EvaluationError(f"camera {self.camera!r} is not in this model; it has {list(camera_names(model))} "
+                                  "(pass --camera NAME with one of them)")
+
+    def __call__(self, env: gymnasium.Env) -> np.ndarray:
+        import mujoco
+
+        model, data = env.unwrapped.model, env.unwrapped.data
+        if self._renderer is None or self._model is not model:
+            self.close()
+            h, w = self.size
+            model.vis.global_.offwidth = max(model.vis.global_.offwidth, w)
+            model.vis.global_.offheight = max(model.vis.global_.offheight, h)
+            self._renderer, self._model = mujoco.Renderer(model, h, w), model
+            if self.fast:  # shadows and reflections are most of a CPU (llvmpipe) frame's cost
+                self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = 0
+                self._renderer.scene.flags[mujoco.mjtRndFlag.mjRND_REFLECTION] = 0
+        self._renderer.update_scene(data, camera=-1 if self.camera is None else self.camera)
+        return self._renderer.render()
+
+    def close(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+
+class PixelObservation(gymnasium.Wrapper):
+    """``Dict(image, proprio)`` observations rendered from a state-based env.
+
+    Args:
+        env: a gymnasium env whose ``unwrapped`` has MuJoCo ``model``/``data`` (or pass ``render``).
+        camera: a camera name or id of the model (``None``: MuJoCo's free camera).
+        size: ``(height, width)`` of the rendered image.
+        flip: one of ``"auto"``, ``"none"``, ``"ud"``, ``"rot180"`` (module docstring).
+        proprio: which part of the state is the proprioception: a ``slice``, a list of indices,
+            a callable ``state -> vector``, or ``None`` (no proprio key).
+        render: replaces the MuJoCo renderer: ``env -> (H, W, 3) uint8`` (e.g. dm_control).
+        image: ``False`` skips rendering (a proprio-only baseline needs no pixels).
+        fast: render without shadows and reflections (several times faster on a CPU renderer;
+            the images differ from the default ones, so demos and rollouts must agree).
+    """
+
+    def __init__(self, env: gymnasium.Env, *, camera: Union[str, int, None] = None, size: Tuple[int, int] = (224, 224),
+                 flip: str = "auto", proprio: ProprioSpec = None, render: Optional[RenderFn] = None,
+                 image: bool = True, fast: bool = False, image_key: str = "image",
+                 proprio_key: str = "proprio") -> None:
+        super().__init__(env)
+        if flip not in FLIPS:
+            raise EvaluationError(f"flip must be one of {FLIPS}, got {flip!r}")
+        if not image and proprio is None:
+            raise EvaluationError("PixelObservation with image=False needs a proprio slice (else it observes nothing)")
+        if len(size) != 2 or min(size) < 1:
+            raise EvaluationError(f"size must be (height, width) with positive entries, got {size!r}")
+        if image:
+            prepare_rendering()  # before the first GL context: see stp_hub.evaluation.runtime
+        self.image_key, self.proprio_key = image_key, proprio_key
+        self.camera, self.size, self._flip_mode, self._proprio = camera, (int(size[0]), int(size[1])), flip, proprio
+        self._with_image = bool(image)
+        self._render: Optional[RenderFn] = None
+        if image:
+            if render is None:
+                cam = MujocoCamera(camera, self.size, fast=fast)
+                cam.check(env)
+                self._render = cam
+            else:
+                self._render = render
+        self._flip: Optional[str] = None if flip == "auto" else flip
+        entries: Dict[str, spaces.Space] = {}
+        if image:
+            entries[image_key] = spaces.Box(0, 255, (self.size[0], self.size[1], 3), np.uint8)
+        if proprio is not None:
+            sample = self._proprio_of(env.observation_space.sample())
+            entries[proprio_key] = spaces.Box(-np.inf, np.inf, sample.shape, np.float32)
+        self.observation_space = spaces.Dict(entries)
+
+    @property
+    def flip(self) -> str:
+        """The orientation fix in use (``"auto"`` is resolved at the first rendered frame)."""
+        return self._flip or self._flip_mode
+
+    def _proprio_of(self, state: Any) -> np.ndarray:
+        p = self._proprio
+        if callable(p) and not isinstance(p, slice):
+            out = p(state)
+        else:
+            out = np.asarray(state).reshape(-1)[p if isinstance(p, slice) else list(p)]  # type: ignore[index, arg-type]
+        return np.asarray(out, dtype=np.float32).reshape(-1)
+
+    def frame(self) -> np.ndarray:
+        """The current camera image, upright, ``(H, W, 3)`` uint8."""
+        assert self._render is not None, "this PixelObservation renders no images (image=False)"
+        img = np.asarray(self._render(self.env))
+        if self._flip is None:
+            if isinstance(self._render, MujocoCamera):
+                self._flip = camera_flip(self.env.unwrapped.model, self.env.unwrapped.data, self.camera)
+            else:
+                self._flip = "none"
+        if img.shape != (self.size[0], self.size[1], 3) or img.dtype != np.uint8:
+            raise EvaluationError(f"the renderer returned {img.shape} {img.dtype}, expected "
+                                  f"({self.size[0]}, {self.size[1]}, 3) uint8")
+        return apply_flip(img, self._flip)
+
+    def _observe(self, state: Any, info: Dict[str, Any]) -> Dict[str, np.ndarray]:
+        info["state"] = np.asarray(state)
+        obs: Dict[str, np.ndarray] = {}
+        if self._with_image:
+            obs[self.image_key] = self.frame()
+        if self._proprio is not None:
+            obs[self.proprio_key] = self._proprio_of(state)
+        return obs
+
+    def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None):
+        state, info = self.env.reset(seed=seed, options=options)
+        info = dict(info)
+        return self._observe(state, info), info
+
+    def step(self, action: Any):
+        state, reward, terminated, truncated, info = self.env.step(action)
+        info = dict(info)
+        return self._observe(state, info), reward, terminated, truncated, info
+
+    def close(self) -> None:
+        if isinstance(self._render, MujocoCamera):
+            self._render.close()
+        super().close()
+
+
+__all__ = ("PixelObservation", "MujocoCamera", "apply_flip", "camera_flip", "camera_names", "FLIPS")

@@ -1,0 +1,167 @@
+"""The paper's evaluation protocol as data: one preset per suite (task family).
+
+Numbers come from the STP paper's appendix tables (policy training; evaluation schemes) and
+from the harness it names, CortexBench (eai-vc ``cortexbench/mujoco_vc``: ``*_BC_config.yaml``,
+``gym_wrapper.py``, ``train_loop.py``) and R3M's ``eval`` branch for Franka-Kitchen. Where
+today's packages differ (MuJoCo 3, ``metaworld`` 3.x v3 tasks, camera names) ``notes`` says what
+was chosen and why. Every field can be overridden from ``stp-eval run`` flags.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+from typing import Any, Dict, Optional, Tuple
+
+from .errors import EvaluationError
+
+
+@dataclass(frozen=True)
+class Preset:
+    """One suite's protocol.
+
+    ``proprio``: ``(start, stop)`` of the state vector used as proprioception (``None``: none).
+    ``base_seeds``: trajectory ``i`` of base seed ``b`` renders with seed ``b + i``; as in
+    CortexBench each base seed also seeds its BC run (``bc_seeds=None``: "paired").
+    ``metric``: ``"success"`` (max over evaluations of the success rate) or ``"return/10"``
+    (DMControl: max mean return divided by 10, i.e. on a 0-100 scale).
+    """
+
+    suite: str
+    tasks: Tuple[str, ...]
+    paper_tasks: Tuple[str, ...]
+    demos: int
+    cameras: Tuple[str, ...]
+    image_size: Tuple[int, int]
+    proprio: Optional[Tuple[int, int]]
+    history: int
+    fuse: str
+    base_seeds: Tuple[int, ...]
+    episodes: int
+    epochs: int
+    eval_every: int
+    batch_size: int
+    lr: float
+    horizon: int
+    metric: str
+    success_rule: str
+    demo_source: str  # "expert": scripted experts record them; "files": --demos-from DIR
+    demo_seed: int = 10_000
+    bc_seeds: Optional[Tuple[int, ...]] = None
+    hidden_sizes: Tuple[int, ...] = (256, 256, 256)
+    package: str = ""
+    extra: str = "eval"
+    status: str = "complete"
+    notes: Tuple[str, ...] = field(default_factory=tuple)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return asdict(self)
+
+    def with_overrides(self, **kw: Any) -> "Preset":
+        """A copy with the given fields replaced (``None`` values are ignored)."""
+        return replace(self, **{k: v for k, v in kw.items() if v is not None})
+
+
+_MW_NOTES = (
+    "Tasks are metaworld 3.x's v3 versions of CortexBench's v2 tasks (the v2 envs are gone from the package); "
+    "v3 has the same objects and success rules, re-tuned for MuJoCo 3.",
+    "The camera top_cap2 is not in the packaged model: it is added at build time from its definition in the "
+    "R3M/CortexBench MetaWorld fork (targetbody 'tablelink', pos (0, 0.9, 0.6)).",
+    "Images are rendered upright by MuJoCo 3's renderer (CortexBench flipped mujoco-py's bottom-up rows); "
+    "cameras whose up axis points down (corner, corner2) are rotated by 180 degrees.",
+    "Demos come from metaworld's scripted experts (CortexBench used its released expert pickles, which need "
+    "mujoco-py); all recorded demos are kept, as in the expert data, and the recorder reports their success rate.",
+    "The object layout of trajectory i is drawn from the env's generator seeded with base + i (CortexBench seeded "
+    "numpy's global generator with it); the layouts differ from the paper's, the protocol does not.",
+    "Success: info['success'] at the last of the 500 steps (CortexBench's env_infos['success'][-1]).",
+    "Evaluation every 5 epochs and at the last (CortexBench's eval_frequency: 5).",
+)
+
+PRESETS: Dict[str, Preset] = {
+    "metaworld": Preset(
+        suite="metaworld",
+        tasks=("assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3"),
+        paper_tasks=("assembly-v2-goal-observable", "bin-picking-v2-goal-observable",
+                     "button-press-topdown-v2-goal-observable", "drawer-open-v2-goal-observable",
+                     "hammer-v2-goal-observable"),
+        demos=25, cameras=("top_cap2",), image_size=(256, 256), proprio=(0, 4), history=3, fuse="flare",
+        base_seeds=(100, 200, 300), episodes=25, epochs=100, eval_every=5, batch_size=256, lr=1e-3,
+        horizon=500, metric="success", success_rule="final", demo_source="expert", package="metaworld",
+        notes=_MW_NOTES),
+    "dmcontrol": Preset(
+        suite="dmcontrol",
+        tasks=("walker-stand", "walker-walk", "reacher-easy", "cheetah-run", "finger-spin"),
+        paper_tasks=("dmc_walker_stand-v1", "dmc_walker_walk-v1", "dmc_reacher_easy-v1", "dmc_cheetah_run-v1",
+                     "dmc_finger_spin-v1"),
+        demos=100, cameras=("0",), image_size=(256, 256), proprio=None, history=3, fuse="flare",
+        base_seeds=(100, 200, 300), episodes=25, epochs=100, eval_every=5, batch_size=256, lr=1e-3,
+        horizon=1000, metric="return/10", success_rule="final", demo_source="files", package="dm_control",
+        extra="dmc", status="demos from files; no env factory in this release",
+        notes=("No scripted experts: demos come from files (CortexBench's dmc-expert pickles or this project's "
+               "episodes) via --demos-from.",
+               "CortexBench reaches DMC through dmc2gym (gym, mujoco-py era); the env factory for dm_control's "
+               "own suite is not in this release, so `stp-eval run --suite dmcontrol` trains from demo files "
+               "and stops before rollouts with an error naming this.")),
+    "adroit": Preset(
+        suite="adroit",
+        tasks=("AdroitHandPen-v1", "AdroitHandRelocate-v1"),
+        paper_tasks=("pen-v0", "relocate-v0"),
+        demos=100, cameras=("vil_camera",), image_size=(256, 256), proprio=(0, 24), history=1, fuse="flare",
+        base_seeds=(100, 200, 300), episodes=25, epochs=100, eval_every=5, batch_size=256, lr=1e-3,
+        horizon=100, metric="success", success_rule="any", demo_source="files", package="gymnasium_robotics",
+        extra="robotics", status="demos from files; no env factory in this release",
+        notes=("History 1 as in the paper's table (CortexBench's Adroit config has history_window 3).",
+               "Proprio: pen uses state[:24], relocate state[:30] (CortexBench get_proprioception).",
+               "gymnasium-robotics' v1 hands replace mj_envs' v0 ones; vil_camera must exist in their model.")),
+    "franka-kitchen": Preset(
+        suite="franka-kitchen",
+        tasks=("microwave", "slide cabinet", "hinge cabinet", "bottom burner", "light switch"),
+        paper_tasks=("kitchen_micro_open-v3", "kitchen_sdoor_open-v3", "kitchen_ldoor_open-v3",
+                     "kitchen_knob1_on-v3", "kitchen_light_on-v3"),
+        demos=25, cameras=("left_cap2", "right_cap2"), image_size=(224, 224), proprio=(0, 9), history=1,
+        fuse="flare", base_seeds=(123, 124, 125), episodes=50, epochs=480, eval_every=20, batch_size=32, lr=1e-3,
+        horizon=50, metric="success", success_rule="any", demo_source="files", package="gymnasium_robotics",
+        extra="robotics", status="demos from files; no env factory in this release",
+        notes=("R3M's Franka-Kitchen (MuJoCo 2.1, d4rl kitchen) is replaced by gymnasium-robotics' FrankaKitchen-v1 "
+               "with one task in tasks_to_complete; its cameras differ from R3M's left_cap2/right_cap2.",
+               "The score is the mean over the two cameras, each a separate run (paper: averaged over views).")),
+    "trifinger": Preset(
+        suite="trifinger",
+        tasks=("reach_cube", "move_cube"), paper_tasks=("reach_cube", "move_cube"),
+        demos=100, cameras=("default",), image_size=(270, 270), proprio=(0, 9), history=1, fuse="flare",
+        base_seeds=(10,), episodes=25, epochs=100, eval_every=5, batch_size=32, lr=1e-4, horizon=750,
+        metric="success", success_rule="final", demo_source="files", package="trifinger_simulation",
+        extra="", status="not supported (no installable simulator on this stack)",
+        notes=("trifinger_simulation (PyBullet) is not offered for this stack; the preset records the paper's "
+               "numbers only.",)),
+}
+
+#: Aliases a user may type.
+SUITE_ALIASES = {"mw": "metaworld", "meta-world": "metaworld", "dmc": "dmcontrol", "dm_control": "dmcontrol",
+                 "kitchen": "franka-kitchen", "frankakitchen": "franka-kitchen"}
+
+#: What the paper reports for its published encoders (Tab. "single-task simulation"), per suite:
+#: what the published weights should approach under the paper's setup. Not measured here.
+PAPER_SCORES: Dict[str, Dict[str, float]] = {
+    "STP (Ego)": {"metaworld": 92.0, "franka-kitchen": 40.9, "dmcontrol": 62.1, "adroit": 48.0, "trifinger": 69.3},
+    "STP (Ego+I)": {"metaworld": 94.1, "franka-kitchen": 42.5, "dmcontrol": 61.6, "adroit": 47.3, "trifinger": 66.7},
+    "MAE (Ego)": {"metaworld": 85.1, "franka-kitchen": 36.7, "dmcontrol": 59.2, "adroit": 43.4, "trifinger": 70.6},
+}
+
+
+def suite_name(name: str) -> str:
+    key = name.strip().lower()
+    key = SUITE_ALIASES.get(key, key)
+    if key not in PRESETS:
+        raise EvaluationError(f"unknown suite {name!r}; choose one of {sorted(PRESETS)}")
+    return key
+
+
+def get_preset(suite: str, task: Optional[str] = None) -> Preset:
+    """The preset of ``suite``; ``task`` (if given) must be one of its tasks or a task of its package."""
+    p = PRESETS[suite_name(suite)]
+    if task is not None and task not in p.tasks and task not in p.paper_tasks and p.suite != "metaworld":
+        raise EvaluationError(f"unknown {p.suite} task {task!r}; the paper's tasks are {list(p.tasks)}")
+    return p
+
+
+__all__ = ("Preset", "PRESETS", "PAPER_SCORES", "get_preset", "suite_name")
