@@ -166,3 +166,31 @@ def test_hf_hub_prefix_loads_stp_hub_format(hub, tmp_path, vitb_files):
     got = json.loads(proc.stdout.strip().splitlines()[-1])
     ref = _run(hub, tmp_path / "hf", tmp_path / "stp")
     assert got["cls"] == ref["cls"] and got["name"] == "vit-b16"
+
+
+def test_force_download_reaches_huggingface_hub(hub, tmp_path):
+    """``from_pretrained`` is the mixin's own, and ``force_download`` goes through to ``hf_hub_download``."""
+    from tests.kit.published import TINY, random_state_dict, write_encoder_pth
+
+    import stp_hub
+
+    sd = random_state_dict("encoder", seed=51, embed_dim=TINY["embed_dim"], depth=TINY["depth"],
+                           num_heads=TINY["num_heads"])
+    out_dir = stp_hub.convert(write_encoder_pth(tmp_path / "tiny.pth", sd, num_heads=TINY["num_heads"]),
+                              tmp_path / "conv")
+    hub.add_repo("me/tiny", {p.name: p for p in out_dir.iterdir()})
+    code = textwrap.dedent("""
+        import json, stp_hub
+        assert "from_pretrained" not in vars(stp_hub.STPEncoder)  # huggingface_hub's public method, not ours
+        a = stp_hub.STPEncoder.from_pretrained("me/tiny")
+        b = stp_hub.STPEncoder.from_pretrained("me/tiny", force_download=True)
+        c = stp_hub.load_stp("hf-hub:me/tiny", force_download=True)
+        same = all((x == y).all().item() for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+        print(json.dumps({"same": same, "source": c.source_info["source"], "dim": a.embed_dim}))
+    """)
+    proc = run_hf_client(code, hub, tmp_path / "hf", extra_env={"STP_HUB_CACHE": str(tmp_path / "stp")})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    got = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert got == {"same": True, "source": "hf-hub:me/tiny", "dim": TINY["embed_dim"]}
+    weights = [p for p in _downloads(hub) if p.endswith("me/tiny/resolve/main/model.safetensors")]
+    assert len(weights) == 3, hub.requests  # once, then once more for each force_download=True
