@@ -65,6 +65,12 @@ def _flag(infos: Dict[str, Any], key: str, i: int) -> Any:
     return np.asarray(infos[key])[i]
 
 
+def _batch_of_one(obs: Any) -> Any:
+    if isinstance(obs, dict):
+        return {k: np.asarray(v)[None] for k, v in obs.items()}
+    return np.asarray(obs)[None]
+
+
 def evaluate(env: Any, act: Act, seeds: Sequence[int], *, rule: str = "final", progress: bool = False,
              desc: str = "evaluating") -> EvalResult:
     """Run one trajectory per seed with ``act(obs_batch) -> actions`` and score it.
@@ -97,7 +103,7 @@ def evaluate(env: Any, act: Act, seeds: Sequence[int], *, rule: str = "final", p
             ok, any_ok, ret = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n)
             while not done.all():
                 t0 = time.perf_counter()
-                batch = obs if vector else np.asarray(obs)[None]
+                batch = obs if vector else _batch_of_one(obs)
                 actions = np.stack([clip_action(a, space) for a in np.asarray(act(batch)).reshape(n, -1)])
                 t1 = time.perf_counter()
                 obs, reward, term, trunc, infos = env.step(actions if vector else actions[0])
