@@ -40,6 +40,7 @@ from ..errors import CheckpointError, NoPretrainedWeightsError
 from ..layout import (Shape, describe_problems, encoder_layout, full_layout, infer_arch,
                       is_encoder_key, layout_problems, sincos_pos_table, split_encoder, strip_wrapper_prefixes)
 from ..optim import param_groups as _param_groups
+from ..pos_table import PosTableCache
 from ..registry import FULL_FILE, ArchConfig, DecoderConfig, get_variant, resolve_source
 from ..sources import FileSource, FolderSource, HubRepoSource, RegistrySource, parse_source
 from ..vit import Attention, Block, Mlp
@@ -215,7 +216,7 @@ class STPPretrainModel(nn.Module):
         pix = arch.patch_size ** 2 * 3
         self.decoder_pred_1 = nn.Linear(e, pix)
         self.decoder_pred_2 = nn.Linear(e, pix)
-        self._dec_pos_cache: Dict[Tuple[int, int, torch.dtype, torch.device], torch.Tensor] = {}
+        self._dec_pos_tables = PosTableCache(e, arch.grid_size)  # the encoder's cache, for the decoder's table
         self.initialize_weights()
 
     # ------------------------------------------------------------------ init
@@ -264,19 +265,16 @@ class STPPretrainModel(nn.Module):
 
     # ------------------------------------------------------------------ position tables
     def _decoder_pos(self, gh: int, gw: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
-        if (gh, gw) == self.arch.grid_size:
-            return self.decoder_pos_embed.to(dtype)
-        key = (gh, gw, dtype, device)
-        table = self._dec_pos_cache.get(key)
-        if table is None:
-            if len(self._dec_pos_cache) > 16:
-                self._dec_pos_cache.clear()
-            table = sincos_pos_table(gh, gw, self.decoder_config.embed_dim).to(device=device, dtype=dtype)
-            self._dec_pos_cache[key] = table
-        return table
+        """The decoder's exact table for a ``gh x gw`` grid (:class:`~stp_hub.pos_table.PosTableCache`)."""
+        return self._dec_pos_tables.get(self.decoder_pos_embed, gh, gw, dtype, device)
+
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):  # type: ignore[override]
+        out = super().load_state_dict(state_dict, strict=strict, assign=assign)
+        self._dec_pos_tables.clear()  # a loaded table replaces the cached cast
+        return out
 
     def _apply(self, fn, *args, **kwargs):  # .to()/.cuda()/.half() invalidate cached tables
-        self._dec_pos_cache = {}
+        self._dec_pos_tables.clear()
         table = self._buffers.get("decoder_pos_embed")
         out = super()._apply(fn, *args, **kwargs)
         # Like the encoder's table: keep the exact float32 formula whatever the weights' dtype
