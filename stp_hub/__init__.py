@@ -13,9 +13,16 @@ from __future__ import annotations
 import importlib
 
 from ._lazy import lazy_attributes
-
-from .errors import (CheckpointError, DownloadVerificationError, InvalidSourceError, NoPretrainedWeightsError,
-                     SourceNotFoundError, STPHubError, UnknownModelError, WeightsUnavailableError)
+from .errors import (
+    CheckpointError,
+    DownloadVerificationError,
+    InvalidSourceError,
+    NoPretrainedWeightsError,
+    SourceNotFoundError,
+    STPHubError,
+    UnknownModelError,
+    WeightsUnavailableError,
+)
 from .registry import get_variant, list_models, register_variant
 
 __version__ = "0.1.0"

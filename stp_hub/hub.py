@@ -74,6 +74,10 @@ def hf_offline(local_files_only: Optional[bool] = None) -> bool:
     return bool(constants.HF_HUB_OFFLINE)
 
 
+def _hf_dir(cache_dir: Optional[PathLike]) -> Optional[str]:
+    return None if cache_dir is None else os.fspath(cache_dir)
+
+
 def hf_cache_location(cache_dir: Optional[PathLike] = None) -> str:
     from huggingface_hub import constants
 
@@ -145,15 +149,20 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
     offline alike. Raises :class:`WeightsUnavailableError` with one readable paragraph.
     """
     from huggingface_hub import hf_hub_download
-    from huggingface_hub.errors import (EntryNotFoundError, HfHubHTTPError, LocalEntryNotFoundError,
-                                        RepositoryNotFoundError, RevisionNotFoundError)
+    from huggingface_hub.errors import (
+        EntryNotFoundError,
+        HfHubHTTPError,
+        LocalEntryNotFoundError,
+        RepositoryNotFoundError,
+        RevisionNotFoundError,
+    )
 
     offline = hf_offline(local_files_only)
     cache_only = bool(local_files_only)
     tried: List[Tuple[str, str]] = []
     for filename in source.filenames:
         try:
-            path = hf_hub_download(source.repo_id, filename, revision=source.revision, cache_dir=cache_dir,
+            path = hf_hub_download(source.repo_id, filename, revision=source.revision, cache_dir=_hf_dir(cache_dir),
                                    local_files_only=cache_only, token=token,
                                    force_download=force_download and not cache_only)
         except LocalEntryNotFoundError:
@@ -182,10 +191,10 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
         except HfHubHTTPError as e:
             raise WeightsUnavailableError(f"downloading {filename} from {source.repo_id} failed: "
                                           f"{str(e).splitlines()[0]}") from None
-        path = Path(path)
-        etag = hub_blob_etag(path)
-        identity = f"etag:{etag}" if etag else f"sha256:{content_sha256(path)}"
-        return ResolvedFile(path, identity, source.repo_id, filename, source.revision)
+        local = Path(path)
+        etag = hub_blob_etag(local)
+        identity = f"etag:{etag}" if etag else f"sha256:{content_sha256(local)}"
+        return ResolvedFile(local, identity, source.repo_id, filename, source.revision)
     raise WeightsUnavailableError(unavailable_paragraph(source, tried, offline, cache_dir, what))
 
 
@@ -223,7 +232,7 @@ def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Option
     source = HubSource(repo_id, tuple(filenames), revision or "main")
     for name in list(filenames) + list(optional):
         try:
-            out[name] = Path(hf_hub_download(repo_id, name, revision=source.revision, cache_dir=cache_dir,
+            out[name] = Path(hf_hub_download(repo_id, name, revision=source.revision, cache_dir=_hf_dir(cache_dir),
                                              local_files_only=bool(local_files_only), token=token,
                                              force_download=force_download and not local_files_only))
         except LocalEntryNotFoundError:
@@ -276,8 +285,9 @@ def refetch(rf: ResolvedFile, *, cache_dir: Optional[PathLike] = None, token: Un
             f"The cached copy of {rf.describe()} is bad, and downloading is switched off (HF_HUB_OFFLINE=1 or "
             "local_files_only=True), so it cannot be fetched again. Run once with network access: stp_hub "
             "then downloads it afresh (force_download=True).")
+    assert rf.repo_id is not None and rf.filename is not None  # from_hub, checked by the caller
     try:
-        path = Path(hf_hub_download(rf.repo_id, rf.filename, revision=rf.revision, cache_dir=cache_dir,
+        path = Path(hf_hub_download(rf.repo_id, rf.filename, revision=rf.revision, cache_dir=_hf_dir(cache_dir),
                                     token=token, force_download=True))
     except (LocalEntryNotFoundError, HfHubHTTPError) as e:
         raise WeightsUnavailableError(f"{rf.describe()} is bad in the cache and downloading it again failed: "

@@ -123,7 +123,7 @@ def _create(timm_name: str, pretrained: bool = False, *, pretrained_cfg: Any = N
         kwargs.setdefault("out_indices", min(3, get_variant(TIMM_TO_VARIANT[timm_name]).arch.depth))
     # pretrained=False: timm's weight loader never runs; _build loads through stp_hub's pipeline
     return build_model_with_cfg(partial(_build, timm_name, pretrained, cfg, cache_dir), timm_name, pretrained=False,
-                                pretrained_cfg=cfg, feature_cfg=dict(feature_cls="getter"), **kwargs)
+                                pretrained_cfg=cfg.to_dict(), feature_cfg=dict(feature_cls="getter"), **kwargs)
 
 
 def _build(timm_name: str, pretrained: bool, cfg: Any, cache_dir: Any, *, num_classes: int = 0,
@@ -186,8 +186,9 @@ def _build(timm_name: str, pretrained: bool, cfg: Any, cache_dir: Any, *, num_cl
     if device is not None or dtype is not None:
         enc.to(device=device, dtype=resolve_dtype(dtype))
     # what timm's FeatureGetterNet reads: one entry per block, embed_dim channels at the patch stride
-    enc.feature_info = [dict(module=f"blocks.{i}", num_chs=enc.arch.embed_dim, reduction=enc.arch.patch_size)
-                        for i in range(enc.arch.depth)]
+    info = [dict(module=f"blocks.{i}", num_chs=enc.arch.embed_dim, reduction=enc.arch.patch_size)
+            for i in range(enc.arch.depth)]
+    setattr(enc, "feature_info", info)  # noqa: B010 -- a plain attribute on a module (mypy sees Module|Tensor)
     return enc
 
 

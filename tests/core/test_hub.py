@@ -170,9 +170,8 @@ def test_hf_hub_prefix_loads_stp_hub_format(hub, tmp_path, vitb_files):
 
 def test_force_download_reaches_huggingface_hub(hub, tmp_path):
     """``from_pretrained`` is the mixin's own, and ``force_download`` goes through to ``hf_hub_download``."""
-    from tests.kit.published import TINY, random_state_dict, write_encoder_pth
-
     import stp_hub
+    from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
     sd = random_state_dict("encoder", seed=51, embed_dim=TINY["embed_dim"], depth=TINY["depth"],
                            num_heads=TINY["num_heads"])

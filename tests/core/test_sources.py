@@ -12,13 +12,10 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.kit.published import TINY, random_state_dict, write_encoder_pth
-
 from stp_hub import cards
-from stp_hub.errors import (CheckpointError, InvalidSourceError, SourceNotFoundError, STPHubError,
-                            UnknownModelError)
-from stp_hub.sources import (HF_HUB_PREFIX, FileSource, FolderSource, HubRepoSource, RegistrySource,
-                             parse_source)
+from stp_hub.errors import CheckpointError, InvalidSourceError, SourceNotFoundError, STPHubError, UnknownModelError
+from stp_hub.sources import HF_HUB_PREFIX, FileSource, FolderSource, HubRepoSource, RegistrySource, parse_source
+from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -173,9 +170,10 @@ def test_load_pretrain_model_refuses_an_encoder_only_hub_repo():
 
 
 def test_timm_weight_sources_route_through_parse_source(tiny_file):
-    from stp_hub.timm_models import _weights_source
-    from stp_hub.registry import get_variant
     import timm.models
+
+    from stp_hub.registry import get_variant
+    from stp_hub.timm_models import _weights_source
 
     variant = get_variant("vit-b16")
     cfg = timm.models.resolve_pretrained_cfg("stp_vit_base_patch16", pretrained_cfg_overlay=dict(file=str(tiny_file)))

@@ -9,13 +9,12 @@ import os
 import pytest
 import torch
 
-from tests.kit.published import TINY, random_state_dict, write_encoder_pth
-
 from stp_hub.errors import CheckpointError
 from stp_hub.hub import ConvertedCache
 from stp_hub.loader import load_stp
 from stp_hub.registry import ArchConfig
 from stp_hub.store import ContentStore
+from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
 ID = "etag:" + "ab" * 32
 

@@ -9,20 +9,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import timm
 import torch
 
-import timm
-from tests.kit.hubserver import STP_REPO, FakeHub, run_hf_client
-from tests.kit.published import TINY, VITB, random_state_dict, write_encoder_pth, write_full_pth
-from tests.kit.reference import reference_cls
-
-import stp_hub
-from stp_hub import registry
+from stp_hub import registry, timm_models
 from stp_hub.encoder import STPEncoder
 from stp_hub.errors import NoPretrainedWeightsError
 from stp_hub.loader import load_stp, save_pretrained
 from stp_hub.registry import ArchConfig, ModelVariant
-from stp_hub import timm_models
+from tests.kit.hubserver import STP_REPO, FakeHub, run_hf_client
+from tests.kit.published import TINY, VITB, random_state_dict, write_encoder_pth, write_full_pth
+from tests.kit.reference import reference_cls
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
 TINY_ARCH = ArchConfig(embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"])
