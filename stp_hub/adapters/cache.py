@@ -42,6 +42,7 @@ from torch import nn
 from .._atomic import atomic_write_bytes, remove_stale_temp_files
 from ..io.episodes import EPISODE_SUFFIXES, FOLDER_ARRAYS, Episode, read_episode
 from ..io.images import IMAGE_EXTENSIONS, image_files, natural_key
+from ..store import sha256_file
 from .feature_dataset import MANIFEST_NAME, DemoFeatureDataset, StaleCacheError, _read_entry, _read_manifest
 
 logger = logging.getLogger(__name__)
@@ -88,8 +89,6 @@ def _weights_version(module: nn.Module) -> Tuple:
 
 def input_fingerprint(path: Path, mode: str = "stat") -> Dict[str, Any]:
     """What identifies an episode's input: size + mtime_ns per file, or a content sha256."""
-    from ..hub import sha256_file
-
     files = [path] if path.is_file() else sorted(
         (p for p in path.iterdir() if p.is_file() and (p.suffix.lower() in IMAGE_SUFFIXES or p.stem in _FOLDER_ARRAYS)),
         key=lambda p: p.name)
