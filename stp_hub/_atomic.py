@@ -13,7 +13,9 @@ import re
 import threading
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Iterator, List, Union
+from typing import Iterator, List, Optional, Union
+
+from .errors import OutputBusyError
 
 PathLike = Union[str, "os.PathLike[str]"]
 _TEMP = re.compile(r"^\..+\.tmp(\.[A-Za-z0-9]+)?$")
@@ -69,6 +71,21 @@ def fsync_dir(path: Path) -> None:
         os.close(fd)
 
 
+_umask_lock = threading.Lock()
+
+
+def default_file_mode() -> int:
+    """``0o666 & ~umask``: the mode ``open(path, "w")`` would give a new file.
+
+    Temp files made by some writers (safetensors, ``tempfile``) are 0600; an output renamed
+    from one must still look like any other file the user's tools write.
+    """
+    with _umask_lock:  # reading the umask means setting it; keep other threads from seeing 0
+        mask = os.umask(0o022)
+        os.umask(mask)
+    return 0o666 & ~mask
+
+
 @contextmanager
 def atomic_path(path: PathLike, *, suffix: str = "", durable_dir: bool = False) -> Iterator[Path]:
     """Yield a temp path next to ``path``; when the block succeeds, fsync it and rename it over ``path``.
@@ -84,6 +101,7 @@ def atomic_path(path: PathLike, *, suffix: str = "", durable_dir: bool = False) 
         yield tmp
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
+            os.fchmod(f.fileno(), default_file_mode())
         os.replace(tmp, path)
         if durable_dir:
             fsync_dir(path.parent)
@@ -96,3 +114,55 @@ def atomic_write_bytes(path: PathLike, data: bytes) -> None:
     """Write ``data`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_bytes(data)
+
+
+@contextmanager
+def exclusive_output(path: PathLike) -> Iterator[Path]:
+    """Hold the one writer lock of ``path`` (a hidden ``.NAME.lock`` beside it) for the block.
+
+    Two processes writing the same output: the second raises :class:`~stp_hub.errors.OutputBusyError` at
+    once instead of racing to the rename. The lock is an ``flock`` (released by the kernel
+    when its holder dies, so a killed run never blocks later ones); the lock file is removed
+    on exit. Where ``flock`` is unavailable the block runs unlocked.
+    """
+    path = Path(path)
+    lock = path.with_name(f".{path.name}.lock")
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - Windows
+        yield path
+        return
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            holder = _lock_holder(fd)
+            os.close(fd)
+            raise OutputBusyError(f"{path} is being written by another process{holder}; wait for it to finish "
+                                    "or choose another output") from None
+        try:  # the file we locked may have been unlinked by a previous holder: lock the current one
+            same = os.fstat(fd).st_ino == os.stat(lock).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            break
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.write(fd, str(os.getpid()).encode())
+        yield path
+    finally:
+        try:
+            os.unlink(lock)
+        except OSError:
+            pass
+        os.close(fd)
+
+
+def _lock_holder(fd: int) -> str:
+    try:
+        pid: Optional[str] = os.pread(fd, 32, 0).decode().strip() or None
+    except OSError:
+        pid = None
+    return f" (pid {pid})" if pid and pid.isdigit() else ""

@@ -9,13 +9,15 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import re
 import sys
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, NoReturn, Optional, Sequence
 
-from ._atomic import atomic_write_bytes
-from .sources import parse_source
+from ._atomic import atomic_path, atomic_write_bytes, exclusive_output, fsync_dir, remove_stale_temp_files
+from .errors import STPHubError
 from .io.images import IMAGE_EXTENSIONS, find_images  # noqa: F401  (the one list and finder; names kept here)
+from .sources import parse_source
 
 OUT_FORMATS = (".npy", ".safetensors", ".pt")
 
@@ -43,7 +45,17 @@ def _sidecar(out: Path) -> Path:
 
 
 def write_features(out: Path, feats: Any, files: Sequence[str], meta: Dict[str, Any]) -> List[Path]:
-    """Write features (+ the file order) atomically in the format named by the suffix."""
+    """Write features and the file order as one commit, in the format named by the suffix.
+
+    ``.safetensors`` and ``.pt`` hold both in one file (one atomic rename). A ``.npy`` keeps
+    the order in ``.npy.json``, which records the sha256 of the ``.npy`` it belongs to; the
+    commit removes the old order first, then renames the features, then the order, so a
+    kill or a full disk at any point leaves the old pair, or new features without an order,
+    never new features beside the old order.
+    """
+    import hashlib
+    import io
+
     import numpy as np
     import torch
 
@@ -51,27 +63,55 @@ def write_features(out: Path, feats: Any, files: Sequence[str], meta: Dict[str, 
 
     suffix = out.suffix.lower()
     record = {**meta, "files": list(files), "shape": list(feats.shape)}
-    written = [out]
     if suffix == ".npy":
-        import io
-
         buf = io.BytesIO()
         np.save(buf, feats.numpy())
-        atomic_write_bytes(out, buf.getvalue())
-        atomic_write_bytes(_sidecar(out), (json.dumps(record, indent=1) + "\n").encode())
-        written.append(_sidecar(out))
-    elif suffix == ".safetensors":
+        data = buf.getvalue()
+        record["features_sha256"] = hashlib.sha256(data).hexdigest()
+        sidecar = _sidecar(out)
+        with atomic_path(sidecar) as tmp_order:
+            with atomic_path(out) as tmp_feats:
+                tmp_feats.write_bytes(data)
+                tmp_order.write_bytes((json.dumps(record, indent=1) + "\n").encode())
+                if sidecar.exists():
+                    sidecar.unlink()  # the old order must never sit beside the new features
+        fsync_dir(out.parent)
+        return [out, sidecar]
+    if suffix == ".safetensors":
         save_safetensors_atomic({"features": feats}, out,
                                 {"files": json.dumps(list(files)), **{k: json.dumps(v) for k, v in meta.items()}})
     elif suffix == ".pt":
-        import io
-
         buf = io.BytesIO()
         torch.save({"features": feats, **record}, buf)
         atomic_write_bytes(out, buf.getvalue())
     else:  # guarded by the caller
         raise CLIError(f"unknown output format {suffix!r}")
-    return written
+    return [out]
+
+
+def check_device(spec: Optional[str]) -> None:
+    """``--device`` checked before any work: a device torch knows, and one this machine has."""
+    if spec is None:
+        return
+    import torch
+
+    from .errors import DeviceUnavailableError
+
+    try:
+        dev = torch.device(spec)
+    except (RuntimeError, ValueError, TypeError):
+        raise CLIError(f"--device {spec!r} is not a device; use e.g. cpu, cuda, cuda:1 or mps") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceUnavailableError(f"--device {spec}: CUDA is not available on this machine (torch "
+                                         f"{torch.__version__}); use --device cpu, or install a CUDA build of torch")
+        if dev.index is not None and dev.index >= torch.cuda.device_count():
+            raise DeviceUnavailableError(f"--device {spec}: this machine has {torch.cuda.device_count()} CUDA "
+                                         f"device(s) (cuda:0 to cuda:{torch.cuda.device_count() - 1})")
+    elif dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
+        raise DeviceUnavailableError(f"--device {spec}: MPS is not available on this machine; use --device cpu")
+    elif dev.type not in ("cpu", "cuda", "mps"):
+        raise DeviceUnavailableError(f"--device {spec}: stp-hub runs on cpu, cuda or mps, not {dev.type}")
 
 
 # ---------------------------------------------------------------------------- commands
@@ -106,13 +146,35 @@ def cmd_extract(args: argparse.Namespace) -> int:
     if args.batch_size < 1:
         raise CLIError(f"--batch-size must be >= 1, got {args.batch_size}")
     files = find_images(args.inputs)
-    source = parse_source(args.model)  # a bad model spec fails here, before the torch import
+    _check_out_folder(out)
+    with exclusive_output(out):  # a second writer of the same --out stops here, before any work
+        remove_stale_temp_files(out.parent)  # what killed writers left
+        return _extract_locked(args, out, files, sidecar)
+
+
+def _check_out_folder(out: Path) -> None:
+    parent = out.parent
+    existing = next((p for p in (parent, *parent.parents) if p.exists()), None)
+    if existing is not None and not existing.is_dir():
+        raise CLIError(f"cannot write {out}: {existing} is a file, not a folder")
+    if out.is_dir():
+        raise CLIError(f"cannot write {out}: it is a folder; name a file ending in {', '.join(OUT_FORMATS)}")
+    if existing is not None and not os.access(existing, os.W_OK | os.X_OK):
+        raise CLIError(f"cannot write {out}: {existing} is not writable (permission denied)")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise CLIError(f"cannot write {out}: {parent}: {e.strerror or e}") from None
+
+
+def _extract_locked(args: argparse.Namespace, out: Path, files: List[Path], sidecar: List[Path]) -> int:
+    check_device(args.device)
     import torch  # only now: argument and input errors above are reported without the torch import
 
     from .loader import load_stp
     from .transforms import load_image
 
-    enc = load_stp(source, device=args.device, dtype=args.dtype, **_load_kwargs(args))
+    enc = load_stp(args.model, device=args.device, dtype=args.dtype, **_load_kwargs(args))
 
     from tqdm.auto import tqdm
 
@@ -128,7 +190,12 @@ def cmd_extract(args: argparse.Namespace) -> int:
     result = torch.cat(feats, 0)
     meta = {"model": args.model, "identity": enc.source_info.get("identity", ""),
             "data_config": enc.data_config.to_dict(), "dtype": str(enc.dtype).replace("torch.", "")}
-    written = write_features(out, result, [str(f) for f in files], meta)
+    if not args.force:  # checked again at the commit: the output may have appeared meanwhile
+        checked_out_path(str(out), OUT_FORMATS, False, also=sidecar)
+    try:
+        written = write_features(out, result, [str(f) for f in files], meta)
+    except OSError as e:  # a full disk, a quota, a file-size limit: the old output (if any) is intact
+        raise CLIError(f"cannot write {out}: {e.strerror or e}; nothing was changed there") from None
     if not args.quiet:
         print(f"wrote {tuple(result.shape)} features of {len(files)} images to "
               f"{', '.join(str(w) for w in written)}", file=sys.stderr)
@@ -197,7 +264,7 @@ def _add_source_opts(p: argparse.ArgumentParser) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="stp-hub", description="STP visual encoders for robot learning.")
+    parser = OneLineParser(prog="stp-hub", description="STP visual encoders for robot learning.")
     parser.add_argument("--version", action="version", version=_version())
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
@@ -259,22 +326,73 @@ def _version() -> str:
     return f"stp-hub {__version__}"
 
 
+class OneLineParser(argparse.ArgumentParser):
+    """argparse whose usage errors are one line, ``<prog>: error: ...`` (no usage block), exit 2."""
+
+    def error(self, message: str) -> "NoReturn":  # type: ignore[override]
+        prog = self.prog.split()[0]
+        where = self.prog[len(prog):].strip()
+        hint = f" (see {self.prog} --help)"
+        self.exit(2, f"{prog}: error: {where + ': ' if where else ''}{' '.join(message.split())}{hint}\n")
+
+
+def describe_error(e: BaseException) -> str:
+    """One line for any error; an OSError names the user's file, not our hidden temp file."""
+    if isinstance(e, OSError) and not isinstance(e, STPHubError) and e.strerror:
+        name = os.fspath(e.filename) if e.filename is not None else ""
+        m = _TEMP_NAME.match(Path(name).name) if name else None
+        if m:
+            name = str(Path(name).with_name(m.group(1)))
+        return f"{e.strerror}: {name}" if name else e.strerror
+    return " ".join(str(e).split()) or type(e).__name__
+
+
+_TEMP_NAME = re.compile(r"^\.(.+?)\.\d+(?:\.\d+)?\.tmp(?:\.[A-Za-z0-9]+)?$")
+
+
+class _Terminated(Exception):
+    """SIGTERM, turned into an exception so that temp files are removed on the way out."""
+
+
+def _on_sigterm(signum: int, frame: Any) -> None:
+    raise _Terminated()
+
+
+def run_main(prog: str, func: Any, args: argparse.Namespace, *, interrupted: str,
+             handled: tuple = (), handled_code: int = 1, error_code: int = 1) -> int:
+    """Run a command; every failure becomes one line ``<prog>: error: ...`` and an exit code.
+
+    ``STP_HUB_DEBUG=1`` re-raises instead. An unexpected exception is a bug, and says so.
+    """
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, _on_sigterm)
+    try:
+        return int(func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"{prog}: {interrupted}", file=sys.stderr)
+        return 130
+    except _Terminated:
+        print(f"{prog}: terminated; {interrupted.split('; ', 1)[-1]}", file=sys.stderr)
+        return 143
+    except Exception as e:  # noqa: BLE001 -- the one place every CLI error becomes one line
+        if os.environ.get("STP_HUB_DEBUG"):
+            raise
+        expected = isinstance(e, (CLIError, STPHubError, ValueError, TypeError, OSError, *handled))
+        msg = describe_error(e)
+        if not expected:
+            msg = (f"unexpected {type(e).__name__}: {msg} (this is a bug in stp_hub; please report it; "
+                   "STP_HUB_DEBUG=1 shows the traceback)")
+        print(f"{prog}: error: {msg}", file=sys.stderr)
+        return handled_code if isinstance(e, handled) else error_code
+
+
 def main(argv: Optional[Sequence[str]] = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    from .errors import STPHubError
-
-    try:
-        return int(args.func(args) or 0)
-    except KeyboardInterrupt:
-        print("stp-hub: interrupted; nothing was written", file=sys.stderr)
-        return 130
-    except (CLIError, STPHubError, ValueError, TypeError, FileExistsError, FileNotFoundError, OSError) as e:
-        if os.environ.get("STP_HUB_DEBUG"):
-            raise
-        msg = " ".join(str(e).split()) or type(e).__name__
-        print(f"stp-hub: error: {msg}", file=sys.stderr)
-        return 1
+    return run_main("stp-hub", args.func, args, interrupted="interrupted; nothing was written")
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -11,15 +11,20 @@ import json
 import os
 import pickle
 from collections import OrderedDict
-from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
 from tests.hostile._kit import TINY_ARCH_KW, assert_library_error, case, tiny_arch, tiny_sd
-from tests.kit.published import (TINY, random_state_dict, write_bare_state_dict, write_encoder_pth,
-                                 write_full_pth, write_safetensors)
+from tests.kit.published import (
+    TINY,
+    random_state_dict,
+    write_bare_state_dict,
+    write_encoder_pth,
+    write_full_pth,
+    write_safetensors,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -13,7 +13,6 @@ import resource
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -21,8 +20,17 @@ import pytest
 import torch
 from PIL import Image
 
-from tests.hostile._kit import (assert_one_line_error, case, cli_cmd, cli_env, outcome, run_cli,
-                                run_cli_subprocess, temp_leftovers, wait_for)
+from tests.hostile._kit import (
+    assert_one_line_error,
+    case,
+    cli_cmd,
+    cli_env,
+    outcome,
+    run_cli,
+    run_cli_subprocess,
+    temp_leftovers,
+    wait_for,
+)
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 RGB = np.random.default_rng(3).integers(0, 256, (48, 64, 3), dtype=np.uint8)
