@@ -1,33 +1,57 @@
 """An STP backbone for LeRobot's ACT policy (Action Chunking Transformer), without LeRobot.
 
+For LeRobot itself -- ``lerobot-train``, ``lerobot-eval``, ``make_policy``, save and reload --
+use the ``act_stp`` / ``diffusion_stp`` policy types of the plugin in ``plugins/lerobot``
+(``pip install -e plugins/lerobot``; see the README's "With LeRobot"). They build no ResNet,
+normalise camera images for STP themselves, and keep the frozen encoder out of checkpoints.
+This module is for users who build ACT by hand.
+
 LeRobot's ``ACT`` (``lerobot/policies/act/modeling_act.py``) builds its image backbone as
 ``IntermediateLayerGetter(resnet, return_layers={"layer4": "feature_map"})``, calls
 ``self.backbone(img)["feature_map"]`` on each camera's ``(B, 3, H, W)`` batch, and projects
 the map with ``encoder_img_feat_input_proj = nn.Conv2d(resnet.fc.in_features, dim_model, 1)``
-(the channel count is read from the ResNet's ``fc.in_features`` at construction). Images
-arrive normalised by the policy's ``normalize_inputs`` with the dataset's camera stats, which
-are the ImageNet mean/std when ``dataset.use_imagenet_stats=True`` (LeRobot's default).
+(the channel count is read from the ResNet's ``fc.in_features`` at construction).
 
 :class:`STPBackbone` answers the same call, ``backbone(x) -> {"feature_map": (B, C, h, w)}``,
 with STP's patch-token map (``C = 768``, ``h, w = H/16, W/16`` for ViT-B), and exposes the
 channel count as ``num_channels``, ``out_channels`` and ``fc.in_features``. The swap on a
-constructed ACT model (``policy.model`` in LeRobot) is :func:`swap_act_backbone`::
+constructed ACT model (``policy.model`` in LeRobot) is :func:`swap_act_backbone`.
 
+Normalisation (LeRobot >= 0.4): it lives in the pre-processor,
+``make_act_pre_post_processors(cfg, dataset_stats=stats)``, not in the policy (``ACTPolicy``
+swallows a ``dataset_stats=`` keyword silently and has no ``normalize_inputs``). The processor
+normalises each camera with ``stats[camera]`` -- the dataset's own camera stats
+(``LeRobotDataset.meta.stats``), or ImageNet's if the dataset was made with
+``use_imagenet_stats=True``. Tell the backbone which, and it re-normalises to the encoder's
+data config::
+
+    from lerobot.policies.act.modeling_act import ACTPolicy
+    from lerobot.policies.act.processor_act import make_act_pre_post_processors
     from stp_hub import load_stp
     from stp_hub.adapters.act import swap_act_backbone
 
-    policy = ACTPolicy(cfg, dataset_stats=stats)              # LeRobot, with use_imagenet_stats=True
-    swap_act_backbone(policy.model, load_stp("vit-b16"))      # frozen STP instead of ResNet-18
+    policy = ACTPolicy(cfg)                                   # cfg.input_features set from the dataset
+    pre, post = make_act_pre_post_processors(cfg, dataset_stats=stats)
+    cam = stats["observation.images.top"]                     # the stats the processor applies
+    swap_act_backbone(policy.model, load_stp("vit-b16"),      # frozen STP instead of ResNet-18
+                      input_mean=cam["mean"].flatten().tolist(), input_std=cam["std"].flatten().tolist())
     # rebuild the optimizer afterwards: the 1x1 projection is a new module
 
-It replaces ``backbone`` and re-creates ``encoder_img_feat_input_proj`` for STP's channel
-count (same ``dim_model``). ACT's 2-D sine position embedding is computed from the map's
-shape, so it adapts on its own. The encoder stays frozen unless you unfreeze it; LeRobot's
-``get_optim_params`` only collects parameters with ``requires_grad``.
+(One ``input_mean``/``input_std`` serves every camera: with per-camera dataset stats, make the
+dataset with ``use_imagenet_stats=True`` or use ``act_stp``.) It replaces ``backbone`` and
+re-creates ``encoder_img_feat_input_proj`` for STP's channel count (same ``dim_model``). ACT's
+2-D sine position embedding is computed from the map's shape, so it adapts on its own. The
+encoder stays frozen unless you unfreeze it; LeRobot's ``get_optim_params`` only collects
+parameters with ``requires_grad``.
+
+Saving: ``ACTPolicy.from_pretrained`` cannot reload a swapped policy (its ``config.json`` still
+names a ResNet, and the projection now takes 768 channels), and ``save_pretrained`` writes the
+whole frozen encoder into ``model.safetensors``. Use ``act_stp`` for anything that is saved.
 
 Input size: the map has one cell per 16x16 patch, so ``H`` and ``W`` must be multiples of
-16 (480x640 gives a 30x40 map), or pass ``resize=(h, w)``; ``pool=2`` halves the map (to
-ResNet's stride 32, a quarter of the tokens) if ACT's sequence gets too long.
+16 (480x640 gives a 30x40 map), or pass ``resize=(h, w)``; the swap checks the cameras of
+``act_model.config`` against that. ``pool=2`` halves the map (to ResNet's stride 32, a quarter
+of the tokens) if ACT's sequence gets too long.
 """
 
 from __future__ import annotations
@@ -137,15 +161,37 @@ def swap_act_backbone(act_model: nn.Module, encoder: nn.Module, **backbone_kwarg
 
     Replaces ``act_model.backbone`` with :class:`STPBackbone` and ``encoder_img_feat_input_proj``
     with a fresh 1x1 ``nn.Conv2d(num_channels, dim_model)`` on the old one's device and dtype.
-    Returns the new backbone. Rebuild the optimizer afterwards.
+    Returns the new backbone. Rebuild the optimizer afterwards. The cameras of
+    ``act_model.config.image_features`` (LeRobot's ACT has them) are checked against the patch
+    size and ``resize`` now, not at the first forward. A swapped policy cannot be reloaded by
+    ``ACTPolicy.from_pretrained``: use the ``act_stp`` policy type (``plugins/lerobot``) to save.
     """
     old = getattr(act_model, "encoder_img_feat_input_proj", None)
     if not hasattr(act_model, "backbone") or not isinstance(old, nn.Conv2d):
         raise TypeError("expected an ACT model with .backbone and a 1x1 nn.Conv2d .encoder_img_feat_input_proj "
                         "(LeRobot's ACT, i.e. policy.model, built with image features)")
     backbone = STPBackbone(encoder, **backbone_kwargs)
+    _check_act_cameras(act_model, backbone)
     proj = nn.Conv2d(backbone.num_channels, old.out_channels, kernel_size=1,
                      device=old.weight.device, dtype=old.weight.dtype)
     act_model.backbone = backbone
     act_model.encoder_img_feat_input_proj = proj
     return backbone
+
+
+def _check_act_cameras(act_model: nn.Module, backbone: STPBackbone) -> None:
+    """Each camera of ``act_model.config`` must reach the encoder at a multiple of its patch size."""
+    from ..errors import InvalidInputError
+
+    features = getattr(getattr(act_model, "config", None), "image_features", None) or {}
+    p = backbone.encoder.patch_size
+    for key, ft in dict(features).items():
+        shape = tuple(getattr(ft, "shape", ()))
+        if len(shape) < 2 or backbone.resize is not None:
+            continue
+        h, w = int(shape[-2]), int(shape[-1])
+        if h % p or w % p:
+            raise InvalidInputError(
+                f"camera {key!r} is {h}x{w}, not a multiple of the patch size {p}: pass "
+                f"swap_act_backbone(..., resize=({max(p, round(h / p) * p)}, {max(p, round(w / p) * p)})) "
+                "(or use the act_stp policy type, whose config field is `resize`)")
