@@ -16,6 +16,7 @@ back; ``"rot180"``, ``"ud"`` (rows only) and ``"none"`` force a choice.
 
 from __future__ import annotations
 
+import time
 from typing import Any, Callable, Dict, Optional, Sequence, Tuple, Union
 
 import numpy as np
@@ -137,6 +138,8 @@ class PixelObservation(gymnasium.Wrapper):
             else:
                 self._render = render
         self._flip: Optional[str] = None if flip == "auto" else flip
+        #: Seconds spent in the wrapped env (physics) and in rendering, since construction.
+        self.timings: Dict[str, float] = {"physics": 0.0, "render": 0.0}
         entries: Dict[str, spaces.Space] = {}
         if image:
             entries[image_key] = spaces.Box(0, 255, (self.size[0], self.size[1], 3), np.uint8)
@@ -176,18 +179,24 @@ class PixelObservation(gymnasium.Wrapper):
         info["state"] = np.asarray(state)
         obs: Dict[str, np.ndarray] = {}
         if self._with_image:
+            t0 = time.perf_counter()
             obs[self.image_key] = self.frame()
+            self.timings["render"] += time.perf_counter() - t0
         if self._proprio is not None:
             obs[self.proprio_key] = self._proprio_of(state)
         return obs
 
     def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None):
+        t0 = time.perf_counter()
         state, info = self.env.reset(seed=seed, options=options)
+        self.timings["physics"] += time.perf_counter() - t0
         info = dict(info)
         return self._observe(state, info), info
 
     def step(self, action: Any):
+        t0 = time.perf_counter()
         state, reward, terminated, truncated, info = self.env.step(action)
+        self.timings["physics"] += time.perf_counter() - t0
         info = dict(info)
         return self._observe(state, info), reward, terminated, truncated, info
 

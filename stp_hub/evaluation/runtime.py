@@ -13,10 +13,11 @@ Two facts of today's stack decide the order (checked on MuJoCo 3.3, torch 2.x, M
 
 from __future__ import annotations
 
+import gc
 import importlib
 import os
 import sys
-from typing import Optional
+from typing import Any, Optional
 
 from .errors import RenderingUnavailableError
 
@@ -70,19 +71,39 @@ def check_rendering() -> str:
         import mujoco
     except ImportError as e:
         raise RenderingUnavailableError('MuJoCo is not installed: pip install "stp-hub[eval]"') from e
-    try:
-        model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>")
-        with mujoco.Renderer(model, 8, 8) as r:
-            r.update_scene(mujoco.MjData(model))
-            r.render()
-    except Exception as e:  # the GL libraries raise many kinds (ImportError, mujoco.FatalError, ...)
+    problem = _probe(mujoco)
+    if problem:
         hint = ("install EGL (apt-get install libegl1 libegl-mesa0) or OSMesa (libosmesa6) and set "
                 "MUJOCO_GL=egl or MUJOCO_GL=osmesa")
         raise RenderingUnavailableError(f"MuJoCo cannot render offscreen with MUJOCO_GL={backend or '(unset)'} "
-                                        f"({type(e).__name__}: {str(e).splitlines()[0] if str(e) else ''}); "
-                                        f"{hint}") from e
+                                        f"({problem}); {hint}")
     _checked = backend
     return backend
+
+
+def _probe(mujoco: Any) -> str:
+    """Render one tiny frame; the failure as text ('' if it worked).
+
+    A failed GL context leaves half-built objects whose ``__del__`` raises at collection; they
+    are collected here, with those destructor errors silenced, so the user sees one line.
+    """
+    problem = ""
+    hook = sys.unraisablehook
+    sys.unraisablehook = lambda unraisable: None
+    try:
+        try:
+            model = mujoco.MjModel.from_xml_string("<mujoco><worldbody><geom size='.1'/></worldbody></mujoco>")
+            renderer = mujoco.Renderer(model, 8, 8)
+            renderer.update_scene(mujoco.MjData(model))
+            renderer.render()
+            renderer.close()
+        except Exception as e:  # the GL libraries raise many kinds (ImportError, mujoco.FatalError, ...)
+            first = str(e).splitlines()[0] if str(e) else ""
+            problem = f"{type(e).__name__}: {first}"
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+    return problem
 
 
 __all__ = ("prepare_rendering", "check_rendering")
