@@ -12,10 +12,9 @@ from types import SimpleNamespace
 import pytest
 from torch import nn
 
-from tests.kit.published import TINY, random_state_dict, write_encoder_pth
-
 from stp_hub import STPHubError, load_stp
 from stp_hub.adapters.act import swap_act_backbone
+from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
 
 @pytest.fixture(scope="module")

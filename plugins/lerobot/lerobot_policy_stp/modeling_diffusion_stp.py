@@ -12,8 +12,13 @@ from typing import Any, Tuple
 
 import torch
 import torchvision
-from lerobot.policies.diffusion.modeling_diffusion import (DiffusionConditionalUnet1d, DiffusionModel,
-                                                           DiffusionPolicy, SpatialSoftmax, _make_noise_scheduler)
+from lerobot.policies.diffusion.modeling_diffusion import (
+    DiffusionConditionalUnet1d,
+    DiffusionModel,
+    DiffusionPolicy,
+    SpatialSoftmax,
+    _make_noise_scheduler,
+)
 from lerobot.policies.pretrained import PreTrainedPolicy
 from lerobot.utils.import_utils import require_package
 from torch import Tensor, nn
@@ -109,7 +114,8 @@ class DiffusionSTPPolicy(STPCheckpointMixin, DiffusionPolicy):
         self.config = config
         self._queues = None
         encoder = load_policy_encoder(config)
-        field = "crop_shape" if config.crop_shape is not None else "resize_shape"
+        field = "crop_shape" if config.crop_shape is not None else (
+            "resize_shape" if config.resize_shape is not None else None)
         map_hw = check_cameras({k: stp_input_size(config, tuple(ft.shape[1:]))
                                 for k, ft in config.image_features.items()}, encoder.patch_size, config,
                                size_field=field)

@@ -121,9 +121,10 @@ def check_visual_normalization(config: Any) -> None:
     name = getattr(mode, "value", mode)
     if mode is not None and str(name).upper() != "IDENTITY":
         raise STPPolicyConfigError(
-            f"normalization_mapping['VISUAL'] is {name!r}, but STP normalises camera images itself with its data "
-            f"config (mean {getattr(config, 'stp_image_mean', None) or 'ImageNet'}); the processor must leave them in "
-            "[0, 1]: set normalization_mapping['VISUAL'] to IDENTITY (the act_stp/diffusion_stp default)")
+            f"normalization_mapping['VISUAL'] is {name!r}, but STP normalises camera images itself with its own "
+            "data config (recorded as stp_image_mean / stp_image_std), so the processor must leave them in [0, 1] "
+            "(normalising them with the dataset's camera stats as well would feed STP wrong inputs): set "
+            "normalization_mapping['VISUAL'] to IDENTITY (the act_stp/diffusion_stp default)")
 
 
 def _map_cells(size: int, patch: int, pool: int) -> int:
@@ -131,10 +132,11 @@ def _map_cells(size: int, patch: int, pool: int) -> int:
 
 
 def check_cameras(cameras: Dict[str, Tuple[int, int]], patch: int, cfg: STPOptions,
-                  size_field: str = "resize") -> Tuple[int, int]:
+                  size_field: Optional[str] = None) -> Tuple[int, int]:
     """Check each camera's STP input size (``name -> (h, w)``); returns the feature-map size.
 
-    The error names the config field to set (``resize``) and a value that works.
+    The error names the config field to set (``resize``) and a value that works; ``size_field`` is
+    the LeRobot field that set the size, if not the camera itself (``crop_shape``, ``resize_shape``).
     """
     if cfg.pool < 1:
         raise STPPolicyConfigError(f"pool must be >= 1, got {cfg.pool} (set --policy.pool)")
@@ -149,9 +151,10 @@ def check_cameras(cameras: Dict[str, Tuple[int, int]], patch: int, cfg: STPOptio
         for key, (h, w) in sizes.items():
             if h % patch or w % patch or h == 0 or w == 0:
                 good = [max(patch, round(h / patch) * patch), max(patch, round(w / patch) * patch)]
+                other = f"change `{size_field}`" if size_field else "record the camera at such a size"
                 raise STPPolicyConfigError(
                     f"camera {key!r} gives STP {h}x{w} images, not a multiple of the patch size {patch}: set "
-                    f"--policy.resize='{good}' (the config field `resize`) or change `{size_field}`")
+                    f"--policy.resize='{good}' (the config field `resize`), or {other}")
     maps = {(_map_cells(h, patch, cfg.pool), _map_cells(w, patch, cfg.pool)) for h, w in sizes.values()}
     if len(maps) != 1:
         raise STPPolicyConfigError(f"cameras give different STP map sizes {sorted(maps)}; set --policy.resize "

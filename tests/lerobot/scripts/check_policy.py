@@ -21,10 +21,10 @@ from lerobot.configs import PreTrainedConfig
 from lerobot.datasets.lerobot_dataset import LeRobotDataset
 from lerobot.policies.factory import get_policy_class, make_policy, make_pre_post_processors
 from lerobot.utils.import_utils import register_third_party_plugins
+from lerobot_policy_stp.stp_features import encoder_prefixes
 from safetensors import safe_open
 
 import stp_hub
-from lerobot_policy_stp.stp_features import encoder_prefixes
 
 
 def same_state(a: torch.nn.Module, b: torch.nn.Module) -> bool:
@@ -84,7 +84,8 @@ def main() -> None:
         "reload_actions_equal": bool(torch.equal(act1, act2)),
         "rollout_steps": len(act1),
         "actions_finite": bool(torch.isfinite(act1).all()),
-        "file_matches_reload": all(torch.equal(saved[k], sd[k]) for k in saved) and set(saved) == set(sd) - set(enc_keys),
+        "file_matches_reload": all(torch.equal(saved[k], sd[k]) for k in saved) and set(saved) == (
+            set(sd) if meta.get("stp_encoder") == "stored" else set(sd) - set(enc_keys)),
         "file_encoder_tensors": sorted(k for k in saved if any(k.startswith(p) for p in prefixes)),
         "file_meta": meta,
         "file_bytes": file.stat().st_size,
