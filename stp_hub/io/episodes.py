@@ -295,7 +295,8 @@ def write_episode(path: PathLike, episode: Episode, *, compress: bool = False, o
     checked = _assemble(str(path), episode.images, keys, extra, allow_float=False)
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:  # a file object: numpy would append ".npz" to the temp name
-            (np.savez_compressed if compress else np.savez)(fh, **checked.arrays())
+            save: Any = np.savez_compressed if compress else np.savez
+            save(fh, **checked.arrays())
     return path
 
 

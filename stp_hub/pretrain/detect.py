@@ -6,8 +6,16 @@ import os
 from typing import Any, Optional, Sequence, Union
 
 from .pairs import PairDataset
-from .sources import (EPISODE_EXTENSIONS, IMAGE_EXTENSIONS, VIDEO_EXTENSIONS, DemoEpisodeDataset,
-                      EgoClipDataset, FrameFolderDataset, VideoFolderDataset, _has_ext)
+from .sources import (
+    EPISODE_EXTENSIONS,
+    IMAGE_EXTENSIONS,
+    VIDEO_EXTENSIONS,
+    DemoEpisodeDataset,
+    EgoClipDataset,
+    FrameFolderDataset,
+    VideoFolderDataset,
+    _has_ext,
+)
 
 __all__ = ["build_dataset"]
 
@@ -38,7 +46,7 @@ def _detect_source(path: str) -> str:
     if not os.path.isdir(path):
         raise FileNotFoundError(f"no such dataset file or folder: {path}")
     n_video = n_episode = n_image = 0
-    for _, dirnames, filenames in os.walk(path, followlinks=True):
+    for _, _dirnames, filenames in os.walk(path, followlinks=True):
         for f in filenames:
             if _has_ext(f, VIDEO_EXTENSIONS):
                 n_video += 1

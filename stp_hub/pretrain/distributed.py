@@ -86,7 +86,7 @@ class PairSampler(DistributedSampler):
         """Skip the first ``n_samples`` of this process's share of the current epoch."""
         self.start = int(n_samples)
 
-    def __iter__(self) -> Iterator[Tuple[int, int]]:  # type: ignore[override]
+    def __iter__(self) -> Iterator[Tuple[int, int]]:
         epoch = self.epoch
         for i in list(super().__iter__())[self.start:]:
             yield (epoch, int(i))

@@ -12,8 +12,16 @@ The pieces live in modules with one job each; this module re-exports them so
 
 from __future__ import annotations
 
-from .config import (ARCH_PRESETS, ATTENTION_MODES, DATA_KINDS, PRECISIONS, SAMPLINGS, ConfigError, TrainConfig,
-                     resolve_arch)
+from .config import (
+                     ARCH_PRESETS,
+                     ATTENTION_MODES,
+                     DATA_KINDS,
+                     PRECISIONS,
+                     SAMPLINGS,
+                     ConfigError,
+                     TrainConfig,
+                     resolve_arch,
+)
 from .distributed import DistInfo, PairSampler, setup_distributed
 from .masking import mask_noise
 from .run import _STRUCTURAL, _TRAJECTORY, LOG_NAME, RUN_CONFIG_NAME, config_for_resume

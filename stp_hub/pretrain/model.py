@@ -36,8 +36,18 @@ from torch.utils.checkpoint import checkpoint
 from ..checkpoints import Checkpoint, check_full_layout, check_pos_embed, read_checkpoint
 from ..encoder import STPEncoder
 from ..errors import CheckpointError, NoPretrainedWeightsError
-from ..layout import (Shape, describe_problems, encoder_layout, full_layout, infer_arch,
-                      is_encoder_key, layout_problems, sincos_pos_table, split_encoder, strip_wrapper_prefixes)
+from ..layout import (
+    Shape,
+    describe_problems,
+    encoder_layout,
+    full_layout,
+    infer_arch,
+    is_encoder_key,
+    layout_problems,
+    sincos_pos_table,
+    split_encoder,
+    strip_wrapper_prefixes,
+)
 from ..optim import param_groups as _param_groups
 from ..pos_table import PosTableCache
 from ..registry import FULL_FILE, ArchConfig, DecoderConfig, get_variant, resolve_source
@@ -101,7 +111,7 @@ class STPPretrainModel(nn.Module):
                             f"(got {type(arch).__name__}, {type(decoder).__name__})")
         if temporal_decoder not in TEMPORAL_DECODERS:
             raise ValueError(f"temporal_decoder must be one of {TEMPORAL_DECODERS}, got {temporal_decoder!r}")
-        for name, r in (("mask_ratio_current", mask_ratio_current), ("mask_ratio_future", mask_ratio_future)):
+        for _name, r in (("mask_ratio_current", mask_ratio_current), ("mask_ratio_future", mask_ratio_future)):
             num_kept(1, r)  # validates 0 < r < 1 with a clear message
         weights = tuple(float(w) for w in loss_weights)
         if len(weights) != 2:
@@ -191,9 +201,10 @@ class STPPretrainModel(nn.Module):
     # ------------------------------------------------------------------ position tables
     def _decoder_pos(self, gh: int, gw: int, dtype: torch.dtype, device: torch.device) -> torch.Tensor:
         """The decoder's exact table for a ``gh x gw`` grid (:class:`~stp_hub.pos_table.PosTableCache`)."""
-        return self._dec_pos_tables.get(self.decoder_pos_embed, gh, gw, dtype, device)
+        table: torch.Tensor = self.decoder_pos_embed  # type: ignore[assignment]  # a registered buffer
+        return self._dec_pos_tables.get(table, gh, gw, dtype, device)
 
-    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):  # type: ignore[override]
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
         self._dec_pos_tables.clear()  # a loaded table replaces the cached cast
         return out

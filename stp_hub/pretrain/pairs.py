@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import logging
 import zipfile
-from typing import Any, Dict, List, Optional, Sequence, Set, Tuple, Union
+from typing import Any, Dict, List, Optional, Sequence, Set, Tuple, Type, Union
 
 import numpy as np
 import torch
@@ -37,7 +37,7 @@ class DatasetUnreadableError(STPHubError, RuntimeError):
 
 
 #: Exceptions that mean "this item cannot be read" (retried) rather than a bug (raised).
-_READ_ERRORS: Tuple[type, ...] = (ClipReadError, OSError, ValueError, EOFError, zipfile.BadZipFile)
+_READ_ERRORS: Tuple[Type[BaseException], ...] = (ClipReadError, OSError, ValueError, EOFError, zipfile.BadZipFile)
 
 
 def _seed_words(*values: int) -> List[int]:

@@ -39,10 +39,18 @@ from ..registry import get_variant, is_registered, list_models
 from . import checkpointing as ckio
 from .config import DATA_KINDS, ConfigError, TrainConfig, resolve_arch
 from .distributed import DistInfo, PairSampler, all_reduce, setup_distributed
-from .optim import absolute_lr, build_optimizer, cosine_lr, set_lr
 from .masking import mask_noise
-from .run import (LOG_NAME, RunDirectory, check_resume, load_run_checkpoint, resolved_settings, restore_run_state,
-                  run_checkpoint, write_run_checkpoint)
+from .optim import absolute_lr, build_optimizer, cosine_lr, set_lr
+from .run import (
+    LOG_NAME,
+    RunDirectory,
+    check_resume,
+    load_run_checkpoint,
+    resolved_settings,
+    restore_run_state,
+    run_checkpoint,
+    write_run_checkpoint,
+)
 
 logger = logging.getLogger("stp_hub.pretrain")
 
@@ -133,9 +141,9 @@ class Trainer:
             self._restore(resume_obj)
         self.net: torch.nn.Module = self.model
         if d.distributed:
-            from torch.nn.parallel import DistributedDataParallel as DDP
-
             import inspect
+
+            from torch.nn.parallel import DistributedDataParallel as DDP
 
             # The only buffers are the fixed sin-cos tables: identical everywhere, never synced per step.
             sync = ({"forward_sync_buffers": False} if "forward_sync_buffers" in inspect.signature(DDP).parameters

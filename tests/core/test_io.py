@@ -10,8 +10,16 @@ from PIL import Image
 
 from stp_hub.errors import STPHubError
 from stp_hub.io import images as io_images
-from stp_hub.io.images import (IMAGE_EXTENSIONS, ImageInputError, ImageReadError, find_images, image_files,
-                               natural_key, open_image, read_image)
+from stp_hub.io.images import (
+    IMAGE_EXTENSIONS,
+    ImageInputError,
+    ImageReadError,
+    find_images,
+    image_files,
+    natural_key,
+    open_image,
+    read_image,
+)
 
 
 def _png(path, arr):
