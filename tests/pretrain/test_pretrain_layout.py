@@ -1,0 +1,90 @@
+"""The split pre-training modules: old import paths, field-named config errors, bounded history, one param_groups."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from stp_hub.pretrain import engine
+from stp_hub.pretrain.config import ConfigError, TrainConfig
+from stp_hub.pretrain.trainer import Trainer
+from tests.kit.util import write_demo_episodes
+
+SIZE = 64
+
+pytestmark = pytest.mark.usefixtures("one_thread")
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory) -> Path:
+    return write_demo_episodes(tmp_path_factory.mktemp("demos"), 12, size=SIZE, seed=0)
+
+
+def test_old_import_paths_are_the_new_objects():
+    from stp_hub.pretrain import config, data, detect, distributed, masking, run, sampling, sources, trainer
+
+    assert engine.TrainConfig is config.TrainConfig and engine.ConfigError is config.ConfigError
+    assert engine.Trainer is trainer.Trainer and engine.train is trainer.train
+    assert engine.PairSampler is distributed.PairSampler and engine.mask_noise is masking.mask_noise
+    assert engine.config_for_resume is run.config_for_resume and engine.LOG_NAME == run.LOG_NAME == "log.jsonl"
+    assert data.FrameSampling is sampling.FrameSampling and data.build_dataset is detect.build_dataset
+    assert data.DemoEpisodeDataset is sources.DemoEpisodeDataset
+
+
+def test_config_errors_name_fields_and_the_cli_writes_flags():
+    cfg = TrainConfig(data="d", out="o", epochs=2, warmup_epochs=5)
+    with pytest.raises(ConfigError) as e:
+        cfg.validate()
+    assert e.value.fields == ("warmup_epochs", "epochs")
+    assert e.value.message == "warmup_epochs (5) must be between 0 and epochs (2)"
+    assert e.value.cli_message() == "--warmup-epochs (5) must be between 0 and --epochs (2)"
+    assert e.value.cli_message({"epochs": "-E"}) == "--warmup-epochs (5) must be between 0 and -E (2)"
+    with pytest.raises(ConfigError) as e:
+        TrainConfig(data="d", out="o", augment=True, precision="fp64").validate()
+    assert e.value.fields == ("precision",) and "precision must be one of bf16, fp16, fp32" in e.value.message
+
+
+def test_cli_prints_flags_for_field_errors(demos, tmp_path, capsys):
+    from stp_hub.pretrain.cli import main
+
+    code = main(["train", "--data", str(demos), "--out", str(tmp_path / "r"), "--arch", "tiny", "--input-size",
+                 str(SIZE), "--no-progress", "--num-workers", "0", "--mask-ratio-current", "1.5"])
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert code == 2 and err == "stp-pretrain: error: --mask-ratio-current must be in (0, 1), got 1.5"
+
+
+def test_history_is_bounded_and_log_jsonl_keeps_every_step(demos, tmp_path):
+    class Small(Trainer):
+        HISTORY_LIMIT = 3
+
+    cfg = TrainConfig(data=str(demos), out=str(tmp_path / "run"), arch="tiny", input_size=SIZE, batch_size=2,
+                      epochs=2, warmup_epochs=1, num_workers=0, log_every=1, interval=4, sampling="fixed",
+                      progress=False, precision="fp32", tensorboard=False, max_steps=7)
+    summary = Small(cfg).fit()
+    assert [h["step"] for h in summary["history"]] == [5, 6, 7]
+    logged = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    steps = [r["step"] for r in logged if "event" not in r]
+    assert steps == list(range(1, 8))
+    assert [r["loss"] for r in logged if r["step"] in (5, 6, 7) and "event" not in r] == pytest.approx(
+        [h["loss"] for h in summary["history"]], rel=1e-6)
+
+
+def test_one_param_groups_for_the_three_callers():
+    import torch
+
+    from stp_hub.optim import no_decay_names
+    from stp_hub.pretrain.config import resolve_arch
+    from stp_hub.pretrain.model import STPPretrainModel
+    from stp_hub.pretrain.optim import param_groups
+
+    torch.manual_seed(0)
+    model = STPPretrainModel(*resolve_arch("tiny", None, SIZE))
+    own = model.param_groups(0.05)
+    named = param_groups(model, 0.05)
+    assert [g["weight_decay"] for g in own] == [g["weight_decay"] for g in named] == [0.05, 0.0]
+    for a, b in zip(own, named):  # the same parameters in the same order, names recorded by both
+        assert [id(p) for p in a["params"]] == [id(p) for _, p in b["params"]]
+        assert a["names"] == [n for n, _ in b["params"]]
+    assert set(own[1]["names"]) == no_decay_names(model) == model.no_weight_decay_names()
