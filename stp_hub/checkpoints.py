@@ -11,10 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import pickle
-import re
 import struct
-import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, Mapping, Optional, Tuple, Union
@@ -22,9 +19,18 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import torch
 
 from .errors import CheckpointError
-from .layout import (describe_problems, encoder_layout, full_layout, infer_arch, layout_problems,
-                     sincos_pos_table, split_encoder, strip_wrapper_prefixes)
+from .layout import (
+    describe_problems,
+    encoder_layout,
+    full_layout,
+    infer_arch,
+    layout_problems,
+    sincos_pos_table,
+    split_encoder,
+    strip_wrapper_prefixes,
+)
 from .registry import ArchConfig, DataConfig, DecoderConfig
+from .safe_load import safe_torch_load
 from .serialization import CONFIG_NAME, FORMAT_VERSION, WEIGHTS_NAME  # noqa: F401 -- defined once, there
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -52,46 +58,9 @@ class Checkpoint:
 
 # ---------------------------------------------------------------------------- reading
 def _torch_load(path: Path) -> Any:
-    def load(mmap: bool) -> Any:
-        with torch.serialization.safe_globals([argparse.Namespace]):
-            return torch.load(path, map_location="cpu", weights_only=True, mmap=mmap)
-
-    try:
-        # mmap keeps the 1.75 GB training checkpoint's optimizer state on disk: only the
-        # tensors we touch are paged in.
-        return load(mmap=zipfile.is_zipfile(path))
-    except pickle.UnpicklingError as e:
-        # torch's message opens with a generic preamble; the offending global is further down.
-        unsafe = _UNSAFE_GLOBAL.search(str(e))
-        if unsafe is None:  # not a refused object but bytes that are no pickle at all
-            raise CheckpointError(
-                f"{path} is not a readable PyTorch checkpoint (its pickle data is invalid: "
-                f"{_weights_unpickler_reason(e)}). It may be truncated or corrupt, or not a checkpoint at "
-                "all: delete it and download it again."
-            ) from None
-        raise CheckpointError(
-            f"{path} holds Python objects that are not safe to unpickle (it references {unsafe.group(1)}, "
-            "which could run arbitrary code). stp_hub only loads tensors, containers and argparse.Namespace. "
-            "If you trust the file, re-save its state dict: "
-            "torch.save(torch.load(p, weights_only=False)['model'], 'clean.pth')"
-        ) from None
-    except Exception as e:  # noqa: BLE001 -- torch.load on arbitrary bytes raises arbitrary types
-        # (IndexError, KeyError, struct.error, ...); every one means the file is not a checkpoint.
-        raise CheckpointError(
-            f"{path} is not a readable PyTorch checkpoint ({type(e).__name__}: {_first_line(e)}). It may be "
-            "truncated or corrupt: delete it and download it again."
-        ) from None
-
-
-_UNSAFE_GLOBAL = re.compile(r"Unsupported global: GLOBAL (\S+)")
-
-
-def _weights_unpickler_reason(e: BaseException) -> str:
-    """The part of torch's weights-only error after its generic preamble."""
-    text = " ".join(str(e).split())
-    _, sep, rest = text.partition("WeightsUnpickler error:")
-    rest = rest.split("Check the documentation")[0].strip() if sep else ""
-    return rest[:200] or _first_line(e)
+    # Only argparse.Namespace beyond tensors and containers: the authors' training checkpoint
+    # stores its args as one. Zip files are memory-mapped (the optimizer state stays on disk).
+    return safe_torch_load(path, allowed=[argparse.Namespace])
 
 
 def _first_line(e: BaseException) -> str:
@@ -226,21 +195,69 @@ def _from_container(obj: Any, path: Path) -> Checkpoint:
         sd, container = obj, "state_dict"
     else:
         keys = ", ".join(map(str, list(obj)[:8]))
+        odd = [f"{k} ({type(v).__name__})" for k, v in obj.items() if not isinstance(v, torch.Tensor)][:5]
         raise CheckpointError(
-            f"{path} is a dict with keys [{keys}] but no 'model' or 'state_dict' entry and not only tensors: "
-            "it is not a known STP checkpoint container"
+            f"{path} is a dict with keys [{keys}] but no 'model' or 'state_dict' entry and not only tensors "
+            f"(not tensors: {', '.join(odd)}): it is not a known STP checkpoint container"
         )
     not_tensors = [k for k, v in sd.items() if not isinstance(v, torch.Tensor)]
     if not_tensors:
         raise CheckpointError(f"{path}: state dict entries that are not tensors: {not_tensors[:5]}")
+    if not sd:
+        raise CheckpointError(f"{path} holds no tensors (an empty state dict): it is not a weight file; "
+                              "download or convert it again")
     sd = strip_wrapper_prefixes(sd)
-    arch = None
-    if all(k in meta for k in ("embed_dim", "depth", "num_heads", "patch_size")):
-        try:
-            arch = infer_arch(sd, num_heads=int(meta["num_heads"]))
-        except (KeyError, ValueError):
-            arch = None
+    arch = _arch_from_metadata(meta, sd, path) if any(k in meta for k in _META_FIELDS) else None
+    if arch is not None:
+        meta["_arch_from"] = f"its metadata ({', '.join(_META_FIELDS)})"
     return Checkpoint(dict(sd), container, path, meta, arch)
+
+
+#: What ``stp_vitb_encoder.pth`` records about its architecture, beside the tensors.
+_META_FIELDS = ("embed_dim", "depth", "num_heads", "patch_size")
+
+
+def _arch_from_metadata(meta: Mapping[str, Any], sd: Mapping[str, torch.Tensor], path: Path) -> ArchConfig:
+    """The architecture a file's metadata states, checked field by field against its tensors.
+
+    A mismatch is an error naming the file, the field and the fix: stp_hub never builds what
+    the tensors happen to allow (an 11-block model from a 12-block file missing a block).
+    """
+    fix = "the file is damaged or its metadata is wrong: download or convert it again"
+    stated: Dict[str, int] = {}
+    for name in _META_FIELDS:
+        if name not in meta:
+            raise CheckpointError(f"{path}: its metadata has {', '.join(k for k in _META_FIELDS if k in meta)} but "
+                                  f"no '{name}'; {fix}")
+        v = meta[name]
+        if isinstance(v, bool) or not isinstance(v, int) or v < 1:
+            raise CheckpointError(f"{path}: its metadata field '{name}' is {v!r}, not a positive integer; {fix}")
+        stated[name] = v
+    try:
+        found = infer_arch(sd, num_heads=stated["num_heads"])
+    except (KeyError, ValueError):
+        found = None  # patch_embed/pos_embed missing or mis-shaped: the layout check names them
+    if found is not None:
+        blocks = sorted({int(k.split(".")[1]) for k in sd if k.startswith("blocks.") and k.split(".")[1].isdigit()})
+        actual = {"embed_dim": found.embed_dim, "patch_size": found.patch_size, "depth": len(blocks)}
+        for name, value in actual.items():
+            if value == stated[name]:
+                continue
+            detail = ""
+            if name == "depth":
+                missing = [i for i in range(stated["depth"]) if i not in blocks]
+                detail = (f" (blocks.{missing[0]}.* {'and more are' if len(missing) > 1 else 'is'} missing)"
+                          if missing else f" (it holds blocks {blocks[0]}-{blocks[-1]})")
+            raise CheckpointError(f"{path}: its metadata says {name}={stated[name]}, but its tensors hold "
+                                  f"{name}={value}{detail}; {fix}")
+    try:
+        return ArchConfig(embed_dim=stated["embed_dim"], depth=stated["depth"], num_heads=stated["num_heads"],
+                          patch_size=stated["patch_size"],
+                          mlp_ratio=found.mlp_ratio if found else 4.0, qkv_bias=found.qkv_bias if found else True,
+                          img_size=found.img_size if found else 224)
+    except ValueError as e:  # e.g. num_heads does not divide embed_dim
+        raise CheckpointError(f"{path}: its metadata field 'num_heads' or 'embed_dim' is inconsistent ({e}); "
+                              f"{fix}") from None
 
 
 def _read_stp_hub_dir(path: Path, dtype: Optional[torch.dtype] = None) -> Checkpoint:
@@ -252,15 +269,56 @@ def _read_stp_hub_dir(path: Path, dtype: Optional[torch.dtype] = None) -> Checkp
     if config.is_file():
         try:
             cfg = json.loads(config.read_text())
-        except (OSError, json.JSONDecodeError) as e:
+        except (OSError, ValueError) as e:  # JSONDecodeError, UnicodeDecodeError
             raise CheckpointError(f"{config} is not valid JSON ({e}): fix or delete it") from None
     sd, meta = _load_safetensors(weights, dtype)
-    stp = cfg.get("stp_hub", {})
-    arch = ArchConfig.from_dict(stp["arch"]) if "arch" in stp else None
-    if arch is None:
+    stp = cfg.get("stp_hub", {}) if isinstance(cfg, dict) else None
+    if not isinstance(stp, dict):
+        raise CheckpointError(f"{config}: 'stp_hub' must be an object, got {type(stp).__name__}; fix or delete it")
+    arch = _config_entry(stp, "arch", ArchConfig, config)
+    if arch is not None:
+        meta["_arch_from"] = f"{config.name}'s stp_hub.arch"
+    else:
         arch = _meta_config(meta, "arch", ArchConfig, weights)
-    data = DataConfig.from_dict(stp["data_config"]) if "data_config" in stp else None
+    data = _config_entry(stp, "data_config", DataConfig, config)
     return Checkpoint(strip_wrapper_prefixes(sd), "stp_hub", path, {**meta, "config": cfg}, arch, data)
+
+
+def _check_fields(value: Mapping[str, Any], cls: Any) -> None:
+    """Every field known and of its declared kind: a number where a number is declared, > 0 for sizes."""
+    import dataclasses
+
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(value) - set(fields))
+    if unknown:
+        raise ValueError(f"unknown field(s) {unknown}; known: {sorted(fields)}")
+    for name, v in value.items():
+        default = fields[name].default
+        if isinstance(default, bool):
+            ok = isinstance(v, bool)
+        elif isinstance(default, int):
+            ok = isinstance(v, int) and not isinstance(v, bool) and v > 0
+        elif isinstance(default, float):
+            ok = isinstance(v, (int, float)) and not isinstance(v, bool) and v == v and v > 0
+        else:
+            ok = True
+        if not ok:
+            raise ValueError(f"field '{name}' is {v!r}, expected a positive {type(default).__name__}")
+
+
+def _config_entry(stp: Mapping[str, Any], key: str, cls: Any, config: Path) -> Any:
+    if key not in stp:
+        return None
+    value = stp[key]
+    if not isinstance(value, dict):
+        raise CheckpointError(f"{config}: stp_hub.{key} must be an object, got {value!r}; "
+                              "re-save the model with save_pretrained (or stp-hub convert)")
+    try:
+        _check_fields(value, cls)
+        return cls.from_dict(value)
+    except (TypeError, ValueError, KeyError, ZeroDivisionError) as e:
+        raise CheckpointError(f"{config}: stp_hub.{key} is invalid ({e}); "
+                              "re-save the model with save_pretrained (or stp-hub convert)") from None
 
 
 # ---------------------------------------------------------------------------- checking
@@ -274,12 +332,7 @@ def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None) -> T
     if arch is None:
         arch = ckpt.arch
     if arch is None:
-        try:
-            arch = infer_arch(enc, guess_heads=False)
-        except KeyError as e:
-            raise CheckpointError(_layout_message(ckpt, e.args[0] if e.args else str(e), None)) from None
-        except ValueError as e:  # attention heads cannot be read off shapes: never guess silently
-            raise CheckpointError(f"{ckpt.path}: {e}") from None
+        arch = _arch_of_bare(ckpt, enc)
     expected = encoder_layout(arch)
     missing, unexpected, bad = layout_problems(enc, expected)
     unexpected = unexpected + other
@@ -289,10 +342,49 @@ def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None) -> T
     if bad_dtype:
         raise CheckpointError(f"{ckpt.path}: tensors must be floating point, found {enc[bad_dtype[0]].dtype} "
                               f"in {bad_dtype[:3]}")
+    check_finite(enc, ckpt.path)
     check_pos_embed(enc["pos_embed"], arch, where=str(ckpt.path))
     if enc["pos_embed"].dtype != torch.float32:  # a half-precision file holds a rounded copy
         enc["pos_embed"] = sincos_pos_table(*arch.grid_size, arch.embed_dim)
     return enc, arch
+
+
+def _arch_of_bare(ckpt: Checkpoint, enc: Mapping[str, torch.Tensor]) -> ArchConfig:
+    """The architecture of a file that records none: a registered variant of the same widths.
+
+    A bare state dict whose widths are a registered variant's is checked against that variant,
+    so one missing its last block is reported as missing ``blocks.N.*``, never read as a
+    shallower model. Widths no variant has need ``arch=``: heads cannot be read off shapes.
+    """
+    from .registry import _VARIANTS  # no I/O: the registry is data
+
+    try:
+        found = infer_arch(enc, guess_heads=True)
+    except KeyError as e:
+        raise CheckpointError(_layout_message(ckpt, e.args[0] if e.args else str(e), None)) from None
+    same = [v.arch for v in _VARIANTS.values() if (v.arch.embed_dim, v.arch.patch_size) ==
+            (found.embed_dim, found.patch_size)]
+    exact = [a for a in same if a.depth == found.depth]
+    if exact or same:
+        return (exact or same)[0]
+    n_blocks = len({k.split(".")[1] for k in enc if k.startswith("blocks.")})
+    raise CheckpointError(
+        f"{ckpt.path} records no architecture, and no registered model is {found.embed_dim} wide with "
+        f"{found.patch_size}-pixel patches (it holds {n_blocks} blocks). The head count cannot be read off the "
+        f"tensors: pass the architecture it was trained with, arch=ArchConfig(embed_dim={found.embed_dim}, "
+        f"patch_size={found.patch_size}, depth=..., num_heads=...), or use a file with metadata (stp-hub convert "
+        "writes one)."
+    )
+
+
+def check_finite(sd: Mapping[str, torch.Tensor], where: Any) -> None:
+    """Refuse NaN/Inf weights: they would give NaN features with no error."""
+    for k, v in sd.items():
+        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+            n = int((~torch.isfinite(v)).sum())
+            raise CheckpointError(f"{where}: tensor '{k}' holds {n} non-finite value(s) (NaN or Inf) of "
+                                  f"{v.numel()}; the weights are damaged (training diverged, or the file is "
+                                  "corrupt). Weights must be finite: use another checkpoint or download it again.")
 
 
 def check_pos_embed(stored: torch.Tensor, arch: ArchConfig, where: str = "checkpoint",
@@ -316,6 +408,8 @@ def _layout_message(ckpt: Checkpoint, problems: str, arch: Optional[ArchConfig])
     n = len(ckpt.state_dict)
     shape = (f"ViT with embed_dim={arch.embed_dim}, depth={arch.depth}, patch={arch.patch_size}"
              if arch else "an STP ViT")
+    if arch is not None and ckpt.metadata.get("_arch_from"):
+        shape += f" (as stated by {ckpt.metadata['_arch_from']})"
     return (f"{ckpt.path} does not match the STP encoder layout expected for {shape} "
             f"(container '{ckpt.container}', {n} tensors): {problems}. Expected the published key layout "
             "(encoder: cls_token, pos_embed, patch_embed.proj.*, blocks.N.*, norm.*; the full files add "
@@ -336,5 +430,4 @@ def check_full_layout(ckpt: Checkpoint, arch: ArchConfig, dec: DecoderConfig = D
 
 # ---------------------------------------------------------------------------- writing
 # The write side lives in ``serialization`` (below the model); these names stay importable here.
-from .serialization import (save_safetensors_atomic, safetensors_metadata, stp_hub_config,  # noqa: E402,F401
-                            write_stp_hub_dir)
+from .serialization import safetensors_metadata, save_safetensors_atomic, stp_hub_config, write_stp_hub_dir  # noqa: E402,F401

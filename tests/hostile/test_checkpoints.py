@@ -51,7 +51,7 @@ def _encoder_pth(tmp_path, sd=None, **meta_over):
 
 # ---------------------------------------------------------------------------- metadata vs tensors
 META = [
-    case("depth_says_more_than_blocks", dict(sd=_drop(tiny_sd(), "blocks.1.")), ["depth", "blocks.1"],
+    case("depth_says_more_than_blocks", dict(sd=_drop(tiny_sd(), "blocks.1."), depth=2), ["depth", "blocks.1"],
          expect="CheckpointError: metadata depth=2 but blocks.1.* missing; names file, field, fix (no 1-block model)"),
     case("depth_says_less_than_blocks", dict(depth=1), ["depth"],
          expect="CheckpointError: metadata depth=1 but the file holds 2 blocks"),
@@ -72,7 +72,7 @@ def test_metadata_that_contradicts_the_tensors_is_refused(over, needles, tmp_pat
     with pytest.raises(ValueError) as e:
         _load(p)
     msg = assert_library_error(e, ValueError, [p.name, *needles])
-    assert "depth=1" not in msg.replace(" ", ""), "the user is told to build the damaged model"
+    assert "arch=" not in msg, "the user is told to build the model the tensors allow"
 
 
 def test_safetensors_arch_metadata_contradicting_tensors_is_refused(tmp_path):
