@@ -35,6 +35,11 @@ ProprioSpec = Union[None, slice, Sequence[int], Callable[[Any], np.ndarray]]
 RenderFn = Callable[[gymnasium.Env], np.ndarray]
 
 
+def _sim(env: Any) -> Any:
+    """The innermost env, which holds MuJoCo's ``model`` and ``data``."""
+    return env.unwrapped
+
+
 def apply_flip(img: np.ndarray, flip: str) -> np.ndarray:
     """``"ud"``: reverse the rows; ``"rot180"``: reverse rows and columns; ``"none"``: as is."""
     if flip == "ud":
@@ -62,7 +67,7 @@ def camera_names(model: Any) -> Tuple[str, ...]:
 
 
 class MujocoCamera:
-    """Renders one camera of a MuJoCo env (``env.unwrapped.model`` / ``.data``) at a fixed size."""
+    """Renders one camera of a MuJoCo env (``_sim(env).model`` / ``.data``) at a fixed size."""
 
     def __init__(self, camera: Union[str, int, None], size: Tuple[int, int], *, fast: bool = False) -> None:
         self.camera, self.size, self.fast = camera, (int(size[0]), int(size[1])), bool(fast)
@@ -70,7 +75,7 @@ class MujocoCamera:
         self._model: Any = None
 
     def check(self, env: gymnasium.Env) -> None:
-        model = env.unwrapped.model
+        model = _sim(env).model
         if isinstance(self.camera, str) and self.camera not in camera_names(model):
             raise EvaluationError(f"camera {self.camera!r} is not in this model; it has {list(camera_names(model))} "
                                   "(pass --camera NAME with one of them)")
@@ -78,7 +83,7 @@ class MujocoCamera:
     def __call__(self, env: gymnasium.Env) -> np.ndarray:
         import mujoco
 
-        model, data = env.unwrapped.model, env.unwrapped.data
+        model, data = _sim(env).model, _sim(env).data
         if self._renderer is None or self._model is not model:
             self.close()
             h, w = self.size
@@ -158,7 +163,7 @@ class PixelObservation(gymnasium.Wrapper):
         if callable(p) and not isinstance(p, slice):
             out = p(state)
         else:
-            out = np.asarray(state).reshape(-1)[p if isinstance(p, slice) else list(p)]  # type: ignore[index, arg-type]
+            out = np.asarray(state).reshape(-1)[p if isinstance(p, slice) else list(p)]  # type: ignore[arg-type]
         return np.asarray(out, dtype=np.float32).reshape(-1)
 
     def frame(self) -> np.ndarray:
@@ -167,7 +172,7 @@ class PixelObservation(gymnasium.Wrapper):
         img = np.asarray(self._render(self.env))
         if self._flip is None:
             if isinstance(self._render, MujocoCamera):
-                self._flip = camera_flip(self.env.unwrapped.model, self.env.unwrapped.data, self.camera)
+                self._flip = camera_flip(_sim(self.env).model, _sim(self.env).data, self.camera)
             else:
                 self._flip = "none"
         if img.shape != (self.size[0], self.size[1], 3) or img.dtype != np.uint8:

@@ -170,8 +170,8 @@ class ProprioDataset:
         eps = [read_episode(p) for p in paths]
         if any(e.proprio is None or e.actions is None for e in eps):
             raise EvaluationError("the proprio-only baseline needs episodes with proprio and actions")
-        self.proprio = torch.from_numpy(np.concatenate([e.proprio for e in eps]))  # type: ignore[misc]
-        self.actions = torch.from_numpy(np.concatenate([e.actions for e in eps]))  # type: ignore[misc]
+        self.proprio = torch.from_numpy(np.concatenate([e.proprio for e in eps]))
+        self.actions = torch.from_numpy(np.concatenate([e.actions for e in eps]))
 
     def __len__(self) -> int:
         return int(self.actions.shape[0])

@@ -112,7 +112,7 @@ def evaluate(env: Any, act: Act, seeds: Sequence[int], *, rule: str = "final", p
                 reward, term, trunc = (np.asarray(x).reshape(n) for x in (reward, term, trunc))
                 active = np.flatnonzero(~done)
                 result.steps += len(active)
-                for i in active:
+                for i in active.tolist():
                     ret[i] += float(reward[i])
                     s = _flag(infos, "success", i) if vector else infos.get("success")
                     if s is None:

@@ -44,7 +44,7 @@ def _metaworld() -> Any:
 
 def tasks() -> Tuple[str, ...]:
     """Every MetaWorld task name of the installed package."""
-    from metaworld.env_dict import ALL_V3_ENVIRONMENTS  # type: ignore[import-not-found]
+    from metaworld.env_dict import ALL_V3_ENVIRONMENTS
 
     _metaworld()
     return tuple(sorted(ALL_V3_ENVIRONMENTS))
@@ -77,7 +77,8 @@ def _seeded(env: Any) -> Any:
 
         def reset(self, *, seed: Optional[int] = None, options: Optional[Dict[str, Any]] = None):
             if seed is not None:
-                self.env.unwrapped.seed(int(seed))
+                inner: Any = self.env.unwrapped
+                inner.seed(int(seed))
             return self.env.reset(options=options)
 
     return SeededLayout(env)
@@ -121,7 +122,8 @@ def expert(task: str) -> Callable[[Any, Dict[str, Any]], np.ndarray]:
 
     if task not in ENV_POLICY_MAP:
         raise EvaluationError(f"MetaWorld has no scripted expert for {task!r}; give demos with --demos-from DIR")
-    policy = ENV_POLICY_MAP[task]()
+    policy_cls: Any = ENV_POLICY_MAP[task]
+    policy = policy_cls()
 
     def act(obs: Any, info: Dict[str, Any]) -> np.ndarray:
         return np.asarray(policy.get_action(info["state"]), dtype=np.float32)
