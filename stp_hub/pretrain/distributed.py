@@ -16,7 +16,7 @@ from torch.utils.data import DistributedSampler
 
 from .config import ConfigError
 
-__all__ = ["DistInfo", "setup_distributed", "all_reduce", "PairSampler"]
+__all__ = ["DistInfo", "setup_distributed", "wrap_ddp", "teardown_distributed", "all_reduce", "PairSampler"]
 
 
 @dataclass
@@ -58,6 +58,35 @@ def setup_distributed(device: str = "auto") -> DistInfo:
         here = True
     return DistInfo(rank=rank, world_size=world, local_rank=local,
                     device=torch.device("cuda", local) if cuda else torch.device("cpu"), initialized_here=here)
+
+
+def wrap_ddp(model: torch.nn.Module, dist_info: DistInfo) -> torch.nn.Module:
+    """``model`` in ``DistributedDataParallel`` for this process's device."""
+    import inspect
+
+    from torch.nn.parallel import DistributedDataParallel as DDP
+
+    # The only buffers are the fixed sin-cos tables: identical everywhere, never synced per step.
+    sync = ({"forward_sync_buffers": False} if "forward_sync_buffers" in inspect.signature(DDP).parameters
+            else {"broadcast_buffers": False})
+    cuda = dist_info.device.type == "cuda"
+    return DDP(model, device_ids=[dist_info.local_rank] if cuda else None, gradient_as_bucket_view=True, **sync)
+
+
+def teardown_distributed(dist_info: DistInfo) -> None:
+    """Leave the process group this run joined (a no-op for one process or a group joined elsewhere)."""
+    if not dist_info.initialized_here:
+        return
+    import torch.distributed as dist
+
+    if dist.is_initialized():
+        # Every rank reaches this point before any tears gloo down: a rank that
+        # destroys its group while a peer still talks to it aborts the peer.
+        try:
+            dist.barrier()
+        finally:
+            dist.destroy_process_group()
+    dist_info.initialized_here = False
 
 
 def all_reduce(t: torch.Tensor, dist_info: DistInfo, op: str = "sum") -> torch.Tensor:

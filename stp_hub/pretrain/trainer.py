@@ -38,7 +38,7 @@ from torch.utils.data import DataLoader
 from ..registry import get_variant, is_registered, list_models
 from . import checkpointing as ckio
 from .config import DATA_KINDS, ConfigError, TrainConfig, resolve_arch
-from .distributed import DistInfo, PairSampler, all_reduce, setup_distributed
+from .distributed import DistInfo, PairSampler, all_reduce, setup_distributed, teardown_distributed, wrap_ddp
 from .masking import mask_noise
 from .optim import absolute_lr, build_optimizer, cosine_lr, set_lr
 from .run import (
@@ -141,15 +141,7 @@ class Trainer:
             self._restore(resume_obj)
         self.net: torch.nn.Module = self.model
         if d.distributed:
-            import inspect
-
-            from torch.nn.parallel import DistributedDataParallel as DDP
-
-            # The only buffers are the fixed sin-cos tables: identical everywhere, never synced per step.
-            sync = ({"forward_sync_buffers": False} if "forward_sync_buffers" in inspect.signature(DDP).parameters
-                    else {"broadcast_buffers": False})
-            self.net = DDP(self.model, device_ids=[d.local_rank] if self.device.type == "cuda" else None,
-                           gradient_as_bucket_view=True, **sync)
+            self.net = wrap_ddp(self.model, d)
         self.run_dir = Path(cfg.out).expanduser() if cfg.out else Path(cfg.resume).parent
         if d.is_main:
             self._open_run_dir()
@@ -461,17 +453,7 @@ class Trainer:
     def close(self) -> None:
         if self.rundir is not None:
             self.rundir.close()
-        if self.dist.initialized_here:
-            import torch.distributed as dist
-
-            if dist.is_initialized():
-                # Every rank reaches this point before any tears gloo down: a rank that
-                # destroys its group while a peer still talks to it aborts the peer.
-                try:
-                    dist.barrier()
-                finally:
-                    dist.destroy_process_group()
-            self.dist.initialized_here = False
+        teardown_distributed(self.dist)
 
 
 def train(cfg: TrainConfig) -> Dict[str, Any]:
