@@ -210,6 +210,8 @@ def infer_arch(sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None,
 
 
 def count_parameters(shapes: Mapping[str, Shape]) -> int:
+    """Number of values in a layout (key -> shape): the one parameter count (``cards.encoder_param_count``
+    and the loader's ``info`` use it), so a count always matches the tensors a file must hold."""
     total = 0
     for s in shapes.values():
         n = 1
