@@ -17,6 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from .io.images import open_image
+from .errors import InvalidInputError, InvalidInputTypeError
 from .registry import DataConfig
 
 ImageInput = Any  # PIL.Image | list[PIL.Image] | np.ndarray | torch.Tensor | list of arrays/tensors
@@ -36,42 +37,62 @@ def _pil_to_chw(img: Any) -> torch.Tensor:
     return torch.from_numpy(arr.copy()).permute(2, 0, 1)
 
 
+_NUMPY_DTYPES = (np.uint8, np.float16, np.float32, np.float64)
+_DTYPE_FIX = "use uint8 (0-255) or float in [0, 1]"
+
+
+def _dtype_error(dtype: Any) -> InvalidInputError:
+    name = str(dtype).replace("torch.", "")
+    hint = {"uint16": " (16-bit pixels: x / 65535 as float, or (x // 257).astype(np.uint8))",
+            "bool": " (a mask: x.astype(np.uint8) * 255)"}.get(name, "")
+    return InvalidInputError(f"unsupported image dtype {name}: {_DTYPE_FIX}{hint}")
+
+
 def _array_to_tensor(x: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
     if isinstance(x, np.ndarray):
-        if x.dtype in (np.uint8, np.float16, np.float32, np.float64):
+        if x.dtype.byteorder not in ("=", "|") and x.dtype.kind in "uf":
+            x = x.astype(x.dtype.newbyteorder("="))  # big-endian data: same values, native order
+        if x.dtype in _NUMPY_DTYPES:
             # np.asarray(pil_image) is read-only; torch warns on wrapping it, so copy those
-            return torch.from_numpy(np.ascontiguousarray(x) if x.flags.writeable else x.copy())
-        raise ValueError(f"unsupported image dtype {x.dtype}: use uint8 (0-255) or float in [0, 1]")
+            return torch.from_numpy(x if x.flags.c_contiguous and x.flags.writeable else x.copy(order="C"))
+        raise _dtype_error(x.dtype)
     if x.dtype == torch.uint8 or x.is_floating_point():
-        return x
-    raise ValueError(f"unsupported image dtype {x.dtype}: use torch.uint8 (0-255) or a float tensor in [0, 1]")
+        return x.detach()
+    raise _dtype_error(x.dtype)
 
 
-def _to_nchw(t: torch.Tensor, channels_last_first: bool) -> torch.Tensor:
-    """Interpret a 2-D/3-D/4-D array as images and return ``(N, C, H, W)``.
+def _to_nchw(t: torch.Tensor, channels_last: bool) -> torch.Tensor:
+    """Read a 2-D/3-D/4-D array as images and return ``(N, C, H, W)``; the one documented reading.
 
-    ``channels_last_first`` says which layout wins when both readings are possible
-    (numpy arrays are usually HWC, torch tensors CHW).
+    numpy arrays are channels-last (HW, HWC, NHWC; NCHW only when the last axis cannot be
+    channels), torch tensors channels-first (HW, CHW, NCHW; HWC/NHWC only when the channels-
+    first axis cannot be channels). A 3-D numpy array is one HWC image: a ``(3, 224, 224)``
+    array may be one CHW image or three grayscale frames, so it is an error saying how to
+    state which, never a guess.
     """
     shape = tuple(t.shape)
     if t.ndim == 2:
         return t[None, None]
     if t.ndim == 3:
         first, last = shape[0] in _CHANNELS, shape[-1] in _CHANNELS
-        if last and (channels_last_first or not first):
+        if channels_last and last:
             return t.permute(2, 0, 1)[None]
-        if first:
-            return t[None]
-        raise ValueError(f"cannot read an image of shape {shape}: expected HWC or CHW with 1, 3 or 4 channels "
-                         "(for a batch of grayscale images add a channel axis, e.g. x[..., None])")
+        if not channels_last and (first or last):  # a tensor: CHW, or HWC when dim 0 cannot be channels
+            return t[None] if first else t.permute(2, 0, 1)[None]
+        kind = "numpy array is read as HWC" if channels_last else "tensor is read as CHW or HWC"
+        other = "one CHW image: pass x.transpose(1, 2, 0)" if channels_last and first else ""
+        gray = "x[..., None]" if channels_last else "x[:, None]"
+        ways = [w for w in (other, f"{shape[0]} grayscale frames: pass {gray} (a batch with a channel axis)") if w]
+        raise InvalidInputError(f"ambiguous image shape {shape}: a 3-D {kind} (one image, 1, 3 or 4 channels), "
+                                f"and this shape is not. If it is {' If it is '.join(w + '.' for w in ways)}")
     if t.ndim == 4:
         first, last = shape[1] in _CHANNELS, shape[-1] in _CHANNELS
-        if last and (channels_last_first or not first):
+        if last and (channels_last or not first):
             return t.permute(0, 3, 1, 2)
         if first:
             return t
-        raise ValueError(f"cannot read a batch of shape {shape}: expected NHWC or NCHW with 1, 3 or 4 channels")
-    raise ValueError(f"expected an image (HW, HWC, CHW) or a batch (NHWC, NCHW), got {t.ndim}-D shape {shape}")
+        raise InvalidInputError(f"cannot read a batch of shape {shape}: expected NHWC or NCHW with 1, 3 or 4 channels")
+    raise InvalidInputError(f"expected an image (HW, HWC, CHW) or a batch (NHWC, NCHW), got {t.ndim}-D shape {shape}")
 
 
 def _fix_channels(x: torch.Tensor) -> torch.Tensor:
@@ -82,17 +103,41 @@ def _fix_channels(x: torch.Tensor) -> torch.Tensor:
         return x[:, :3]  # drop alpha, as PIL's convert("RGB") does
     if c in (1, 2):
         return x[:, :1].expand(-1, 3, -1, -1)
-    raise ValueError(f"expected 1, 3 or 4 channels, got {c}")
+    raise InvalidInputError(f"expected 1, 3 or 4 channels, got {c}")
 
 
 def _check_values(x: torch.Tensor) -> None:
     if x.is_floating_point():
         if not torch.isfinite(x).all():
-            raise ValueError("images contain NaN or infinite values")
+            raise InvalidInputError("images contain NaN or infinite values; they give NaN features")
         lo, hi = x.min().item(), x.max().item()
         if lo < -FLOAT_RANGE_SLACK or hi > 1 + FLOAT_RANGE_SLACK:
             hint = " (looks like 0-255: pass uint8, or divide by 255)" if hi > 2 else ""
-            raise ValueError(f"float images must be in [0, 1], got values in [{lo:.3g}, {hi:.3g}]{hint}")
+            raise InvalidInputError(f"float images must be in [0, 1], got values in [{lo:.3g}, {hi:.3g}]{hint}")
+
+
+def _parse_array(images: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
+    """The one reading of an array input: dtype, layout, channels, size, then values."""
+    x = _fix_channels(_to_nchw(_array_to_tensor(images), channels_last=isinstance(images, np.ndarray)))
+    if x.shape[0] == 0 or x.shape[-1] == 0 or x.shape[-2] == 0:
+        raise InvalidInputError(f"empty batch or zero-sized image: shape {tuple(images.shape)}")
+    _check_values(x)
+    return x
+
+
+def check_batch_size(value: Any, name: str = "batch_size", *, allow_none: bool = False) -> Optional[int]:
+    """A batch size is a positive integer (numpy integers too); bools, floats and strings are refused."""
+    import operator
+
+    if value is None and allow_none:
+        return None
+    if isinstance(value, bool) or isinstance(value, float) or not hasattr(value, "__index__"):
+        raise InvalidInputTypeError(f"{name} must be an integer >= 1{' or None' if allow_none else ''}, "
+                                    f"got {value!r} ({type(value).__name__})")
+    n = operator.index(value)
+    if n < 1:
+        raise InvalidInputError(f"{name} must be >= 1, got {n}")
+    return n
 
 
 class Preprocessor:
@@ -115,7 +160,7 @@ class Preprocessor:
             images = [images]
         if isinstance(images, (list, tuple)):
             if not images:
-                raise ValueError("empty batch: expected at least one image")
+                raise InvalidInputError("empty batch: expected at least one image")
             parts = [self._one(img, i) for i, img in enumerate(images)]
             if any(p.is_floating_point() for p in parts):
                 parts = [p.float() / 255 if p.dtype == torch.uint8 else p for p in parts]
@@ -123,30 +168,26 @@ class Preprocessor:
                 return torch.cat(parts, 0)
             return parts
         if isinstance(images, (np.ndarray, torch.Tensor)):
-            t = _array_to_tensor(images)
-            x = _fix_channels(_to_nchw(t, channels_last_first=isinstance(images, np.ndarray)))
-            if x.shape[0] == 0 or x.shape[-1] == 0 or x.shape[-2] == 0:
-                raise ValueError(f"empty batch or zero-sized image: shape {tuple(images.shape)}")
-            _check_values(x)
-            return x
+            return _parse_array(images)
         hint = (" (open image files first, e.g. stp_hub.transforms.load_image(path))"
                 if isinstance(images, (str, os.PathLike)) else "")
-        raise TypeError(f"unsupported image input {type(images).__name__}: pass a PIL image, a list of them, "
-                        f"a numpy array or a torch tensor{hint}")
+        raise InvalidInputTypeError(f"unsupported image input {type(images).__name__}: pass a PIL image, a list of "
+                                    f"them, a numpy array or a torch tensor{hint}")
 
     def _one(self, img: Any, i: int) -> torch.Tensor:
         if _is_pil(img):
             return _pil_to_chw(img)[None]
         if isinstance(img, (np.ndarray, torch.Tensor)):
             if img.ndim not in (2, 3):
-                raise ValueError(f"item {i} of the list has shape {tuple(img.shape)}: list items must be single "
-                                 "images (HW, HWC or CHW); pass a batch as one array instead")
-            x = _fix_channels(_to_nchw(_array_to_tensor(img), channels_last_first=isinstance(img, np.ndarray)))
-            _check_values(x)
-            return x
+                raise InvalidInputError(f"item {i} of the list has shape {tuple(img.shape)}: list items must be "
+                                        "single images (HW, HWC or CHW); pass a batch as one array instead")
+            try:
+                return _parse_array(img)
+            except InvalidInputError as e:
+                raise InvalidInputError(f"item {i} of the list: {e}") from None
         hint = (": open image files first, e.g. stp_hub.transforms.load_image(path)"
                 if isinstance(img, (str, os.PathLike)) else "")
-        raise TypeError(f"item {i} of the list is a {type(img).__name__}, not an image{hint}")
+        raise InvalidInputTypeError(f"item {i} of the list is a {type(img).__name__}, not an image{hint}")
 
     # -------------------------------------------------------------- resizing
     def resize(self, x: torch.Tensor) -> torch.Tensor:

@@ -34,15 +34,12 @@ ERRORS = [
          expect="InvalidInputError: ambiguous CHW image vs 3 grayscale frames; says how to state the layout"),
     case("numpy_8x64x64_gray_stack", lambda: np.zeros((8, 64, 64), np.uint8), ValueError, ["(8, 64, 64)", "[..., None]"],
          expect="InvalidInputError: a stack of grayscale frames must say so with a channel axis"),
-    case("torch_224x224x3_hwc_3d", lambda: torch.zeros(224, 224, 3, dtype=torch.uint8), ValueError,
-         ["(224, 224, 3)", "permute(2, 0, 1)"],
-         expect="InvalidInputError: a 3-D tensor is CHW; HWC must be permuted (no guess)"),
     case("torch_8x64x64_gray_stack", lambda: torch.zeros(8, 64, 64, dtype=torch.uint8), ValueError, ["(8, 64, 64)"],
          expect="InvalidInputError: 8 grayscale frames are not one image"),
     case("numpy_bool", lambda: U8 > 128, ValueError, ["bool", "uint8"], expect="InvalidInputError naming bool"),
     case("numpy_int64", lambda: U8.astype(np.int64), ValueError, ["int64", "uint8"], expect="InvalidInputError naming int64"),
     case("numpy_uint16", lambda: U8.astype(np.uint16) * 257, ValueError, ["uint16"], expect="InvalidInputError naming uint16"),
-    case("numpy_object", lambda: np.array([[U8]], dtype=object).reshape(1, 1)[0, 0].astype(object), ValueError,
+    case("numpy_object", lambda: U8.astype(object), ValueError,
          ["object"], expect="InvalidInputError naming object dtype"),
     case("numpy_complex", lambda: U8.astype(np.complex64), ValueError, ["complex"], expect="InvalidInputError naming complex64"),
     case("numpy_str", lambda: np.full((8, 8, 3), "a"), ValueError, ["<U1"], expect="InvalidInputError naming the str dtype"),
@@ -100,6 +97,8 @@ EQUAL = [
     case("gray_hw_vs_rgb", lambda: U8[..., 0], lambda: np.repeat(U8[..., :1], 3, -1), expect="grey replicated to RGB"),
     case("one_pixel_image", lambda: U8[:1, :1], lambda: np.broadcast_to(U8[:1, :1], (4, 4, 3)).copy(),
          expect="a 1x1 image equals its constant 4x4 version"),
+    case("torch_hwc_3d", lambda: torch.from_numpy(U8), lambda: _chw(U8),
+         expect="a tensor whose dim 0 cannot be channels is HWC (documented): same features"),
     case("numpy_nchw_batch", lambda: U8.transpose(2, 0, 1)[None].copy(), lambda: U8[None],
          expect="an unambiguous NCHW numpy batch equals NHWC"),
 ]
@@ -183,11 +182,12 @@ def test_forward_float64_and_bf16_inputs_are_cast(tiny_enc):
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(hnp.arrays(np.uint8, st.tuples(st.integers(1, 3), st.integers(1, 40), st.integers(1, 40), st.just(3))))
 def test_every_uint8_batch_reads_the_same_in_every_kind(tiny_enc, x):
-    """NHWC numpy == NCHW torch == NHWC torch == a list of HWC arrays, for any uint8 batch."""
+    """NHWC numpy == NCHW torch == a list of HWC arrays (== NHWC torch where dim 1 cannot be channels)."""
     want = tiny_enc.extract(x)
     assert want.shape == (x.shape[0], tiny_enc.embed_dim) and torch.isfinite(want).all()
     t = torch.from_numpy(x)
-    for got in (tiny_enc.extract(t.permute(0, 3, 1, 2)), tiny_enc.extract(t), tiny_enc.extract(list(x))):
+    kinds = [t.permute(0, 3, 1, 2), list(x)] + ([t] if x.shape[1] > 4 else [])
+    for got in map(tiny_enc.extract, kinds):
         torch.testing.assert_close(got, want, rtol=0, atol=1e-4)
 
 
