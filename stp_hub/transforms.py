@@ -16,8 +16,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .io.images import open_image
 from .errors import InvalidInputError, InvalidInputTypeError
+from .io.images import open_image
 from .registry import DataConfig
 
 ImageInput = Any  # PIL.Image | list[PIL.Image] | np.ndarray | torch.Tensor | list of arrays/tensors
