@@ -330,6 +330,19 @@ def use_verified(rf: ResolvedFile, use: Callable[[ResolvedFile], T], *, cache_di
                            "trust, e.g. load_stp('/path/to/stp_vitb_encoder.pth').") from None
 
 
+def evict_hub_file(rf: ResolvedFile) -> None:
+    """Deprecated: stp_hub no longer deletes files from the Hugging Face cache behind its back.
+
+    Kept for this release; it now re-fetches the file through huggingface_hub instead
+    (:func:`refetch`, ``force_download=True``), which replaces the cached copy.
+    """
+    import warnings
+
+    warnings.warn("stp_hub.hub.evict_hub_file is deprecated: use stp_hub.hub.refetch(rf) (huggingface_hub's "
+                  "force_download=True) or stp_hub.hub.use_verified", DeprecationWarning, stacklevel=2)
+    refetch(rf)
+
+
 # ---------------------------------------------------------------------------- converted cache
 class ConvertedCache:
     """Safetensors copies of published ``.pth`` encoders, keyed by the source's identity.
@@ -340,6 +353,7 @@ class ConvertedCache:
     """
 
     FILE = "model.safetensors"
+    ENTRY = ContentStore.MANIFEST
 
     def __init__(self, root: Optional[PathLike] = None) -> None:
         self.root = stp_cache_dir(root) / "converted"
