@@ -17,7 +17,7 @@ import torch
 import torch.nn.functional as F
 
 from .errors import InvalidInputError, InvalidInputTypeError
-from .io.images import open_image
+from .io.images import ImageReadError, open_image, to_rgb
 from .registry import DataConfig
 
 ImageInput = Any  # PIL.Image | list[PIL.Image] | np.ndarray | torch.Tensor | list of arrays/tensors
@@ -31,8 +31,10 @@ def _is_pil(x: Any) -> bool:
 
 
 def _pil_to_chw(img: Any) -> torch.Tensor:
-    if img.mode != "RGB":
-        img = img.convert("RGB")  # palette, gray, RGBA (alpha dropped), CMYK, 16-bit
+    try:
+        img = to_rgb(img)  # the one reading of every PIL mode (16-bit scaled, float as [0, 1])
+    except ImageReadError as e:
+        raise InvalidInputError(str(e)) from None
     arr = np.asarray(img, dtype=np.uint8)
     return torch.from_numpy(arr.copy()).permute(2, 0, 1)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 import glob
 import os
 import re
+import struct
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, List, Sequence, Tuple, Union
 
@@ -20,7 +21,8 @@ if TYPE_CHECKING:  # numpy is imported by read_image only, so the CLI's file fin
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-__all__ = ["IMAGE_EXTENSIONS", "ImageReadError", "ImageInputError", "is_image_file", "open_image",
+__all__ = ["IMAGE_EXTENSIONS", "ImageReadError", "ImageNotFoundError", "ImageInputError", "is_image_file",
+           "open_image", "to_rgb",
            "read_image", "natural_key", "image_files", "find_images"]
 
 #: File endings read as images (all decoded by Pillow).
@@ -43,20 +45,73 @@ def is_image_file(name: Union[str, Path]) -> bool:
     return os.fspath(name).lower().endswith(IMAGE_EXTENSIONS)
 
 
+class ImageNotFoundError(ImageReadError, FileNotFoundError):
+    """An image path that names no file (a ``FileNotFoundError`` too)."""
+
+
 def open_image(path: PathLike) -> Any:
-    """Open an image file as a fully loaded RGB PIL image.
+    """Open an image file as a fully loaded RGB PIL image, as it is displayed.
 
-    Raises :class:`ImageReadError` (a ``ValueError``) naming the file for a missing,
-    truncated or undecodable file, never Pillow's own error.
+    EXIF orientation is applied; 16-bit and float images are scaled as :func:`to_rgb`
+    documents. An animation (which frame?), a file above Pillow's decompression-bomb limit
+    (``PIL.Image.MAX_IMAGE_PIXELS``), and a missing, truncated or undecodable file raise
+    :class:`ImageReadError` (a ``ValueError``; :class:`ImageNotFoundError` for a missing
+    file) naming the file, never Pillow's own error.
     """
-    from PIL import Image, UnidentifiedImageError
+    import warnings
 
+    from PIL import Image, ImageOps, UnidentifiedImageError
+
+    where = os.fspath(path)
+    if not os.path.lexists(where):
+        raise ImageNotFoundError(f"cannot read image {where}: no such file")
     try:
-        with Image.open(path) as im:
-            im.load()
-            return im.convert("RGB")
-    except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
-        raise ImageReadError(f"cannot read image {os.fspath(path)}: {e}") from None
+        with warnings.catch_warnings():
+            warnings.simplefilter("error", Image.DecompressionBombWarning)  # refused, not decoded
+            with Image.open(where) as im:
+                frames = getattr(im, "n_frames", 1)
+                if frames > 1:
+                    raise ImageReadError(f"cannot read image {where}: it holds {frames} frames (an animation or a "
+                                         "multi-page file), and which one is meant is ambiguous; save the frame you "
+                                         "want as its own file (e.g. with PIL.ImageSequence)")
+                im.load()
+                return to_rgb(ImageOps.exif_transpose(im), where)
+    except ImageReadError:
+        raise
+    except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
+        raise ImageReadError(f"cannot read image {where}: too many pixels for a safe decode ({e}); if you trust "
+                             "the file, raise PIL.Image.MAX_IMAGE_PIXELS") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, struct.error, MemoryError) as e:
+        raise ImageReadError(f"cannot read image {where}: {e}") from None
+
+
+def to_rgb(img: Any, where: str = "image") -> Any:
+    """A PIL image as 8-bit RGB, reading every mode one documented way.
+
+    Palette, grey, 1-bit, grey+alpha, RGBA (alpha dropped), CMYK: Pillow's ``convert("RGB")``.
+    16-bit grey (``I;16*``, and ``I`` whose values fit 16 bits): ``round(v / 257)``, so white
+    stays white (Pillow would clip it to 255 at 256). Float (``F``): values in [0, 1], as
+    float arrays are read; other ranges are an error, never a silent black or white image.
+    """
+    import numpy as np
+    from PIL import Image
+
+    mode = img.mode
+    if mode.startswith("I;16") or mode == "I" or mode == "F":
+        a = np.asarray(img).astype(np.float64)
+        lo, hi = (float(a.min()), float(a.max())) if a.size else (0.0, 0.0)
+        if mode == "F":
+            if not (np.isfinite(a).all() and lo >= 0.0 and hi <= 1.0):
+                raise ImageReadError(f"cannot read image {where}: a float image must hold values in [0, 1], it holds "
+                                     f"[{lo:.4g}, {hi:.4g}]; rescale it to [0, 1] (or save it as 8-bit)")
+            g = np.round(a * 255.0)
+        else:
+            if lo < 0 or hi > 65535:
+                raise ImageReadError(f"cannot read image {where}: 32-bit integer pixels in [{lo:.0f}, {hi:.0f}] do "
+                                     "not fit 16 bits; save it as 8- or 16-bit")
+            g = np.round(a / 257.0)
+        return Image.fromarray(np.repeat(g.astype(np.uint8)[..., None], 3, -1), "RGB")
+    return img if mode == "RGB" else img.convert("RGB")
 
 
 def read_image(path: PathLike) -> "np.ndarray":

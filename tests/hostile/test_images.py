@@ -66,7 +66,7 @@ def _gray3(a: np.ndarray) -> np.ndarray:
 READABLE = [
     case("png16_gray", "g16.png", lambda: _save(Image.fromarray(_gray16()), "PNG"), lambda: _gray3(GRAY),
          expect="16-bit grey scaled to 8 bits (not clipped to white)"),
-    case("tiff_I16", "g16.tif", lambda: _save(Image.fromarray(_gray16(), "I;16"), "TIFF"), lambda: _gray3(GRAY),
+    case("tiff_I16", "g16.tif", lambda: _save(Image.fromarray(_gray16()), "TIFF"), lambda: _gray3(GRAY),
          expect="I;16 TIFF scaled to 8 bits"),
     case("tiff_F_unit_range", "f.tif", lambda: _save(Image.fromarray(GRAY.astype(np.float32) / 255), "TIFF"),
          lambda: _gray3(GRAY), expect="float TIFF in [0, 1] read as [0, 1] (not all black)"),
