@@ -35,7 +35,7 @@ PathLike = Union[str, "os.PathLike[str]"]
 ENV_VERIFY = "STP_HUB_VERIFY"
 _HASH_CHUNK = 8 << 20
 
-__all__ = ["ContentStore", "sha256_file", "stat_key", "ENV_VERIFY"]
+__all__ = ["ContentStore", "sha256_file", "stat_key", "file_record", "verify_file", "ENV_VERIFY"]
 
 
 def sha256_file(path: PathLike) -> str:
@@ -53,6 +53,30 @@ def stat_key(path: Path) -> str:
     """What changes when a file is rewritten or replaced: size, mtime and inode."""
     st = path.stat()
     return f"{st.st_size}:{st.st_mtime_ns}:{st.st_ino}"
+
+
+def file_record(path: Path) -> Dict[str, Any]:
+    """What a cache records about a file it wrote: size, sha256, and the stat it was hashed at."""
+    return {"size": path.stat().st_size, "sha256": sha256_file(path), "verified_stat": stat_key(path)}
+
+
+def verify_file(path: Path, record: Dict[str, Any]) -> bool:
+    """Check ``path`` against its :func:`file_record`; raise ``ValueError`` saying what differs.
+
+    The size is checked always, the sha256 whenever the file's stat changed since it was last
+    verified (always with ``STP_HUB_VERIFY=full``). Returns whether ``record`` was updated (a
+    re-hash passed), so the caller can save it. The one verification rule of every cache.
+    """
+    if path.stat().st_size != record.get("size"):
+        raise ValueError("its size changed")
+    full = os.environ.get(ENV_VERIFY, "").lower() == "full"
+    if not full and record.get("verified_stat") == stat_key(path):
+        return False
+    if sha256_file(path) != record.get("sha256"):
+        raise ValueError("its content hash changed")
+    changed = record.get("verified_stat") != stat_key(path)
+    record["verified_stat"] = stat_key(path)
+    return changed
 
 
 def _read_json(path: Path) -> Dict[str, Any]:
@@ -94,13 +118,7 @@ class ContentStore:
             return None
         path = d / name
         try:
-            if path.stat().st_size != record.get("size"):
-                raise ValueError("its size changed")
-            full = os.environ.get(ENV_VERIFY, "").lower() == "full"
-            if full or record.get("verified_stat") != stat_key(path):
-                if sha256_file(path) != record.get("sha256"):
-                    raise ValueError("its content hash changed")
-                record["verified_stat"] = stat_key(path)
+            if verify_file(path, record):
                 self._write_manifest(d, entry)
         except (OSError, ValueError) as e:
             logger.warning("discarding the corrupt cache entry %s (%s); it will be rebuilt", path, e)
@@ -115,8 +133,7 @@ class ContentStore:
         entry = _read_json(d / self.MANIFEST)
         if entry.get("identity") != identity:
             entry = {"identity": identity, "files": {}, "meta": {}}
-        entry.setdefault("files", {})[name] = {"size": path.stat().st_size, "sha256": sha256_file(path),
-                                               "verified_stat": stat_key(path)}
+        entry.setdefault("files", {})[name] = file_record(path)
         entry["meta"] = {**entry.get("meta", {}), **dict(meta or {})}
         self._write_manifest(d, entry, strict=True)
         return path

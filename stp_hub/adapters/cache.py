@@ -42,8 +42,9 @@ from torch import nn
 from .._atomic import atomic_write_bytes, remove_stale_temp_files
 from ..io.episodes import EPISODE_SUFFIXES, FOLDER_ARRAYS, Episode, read_episode
 from ..io.images import IMAGE_EXTENSIONS, image_files, natural_key
-from ..store import sha256_file
-from .feature_dataset import MANIFEST_NAME, DemoFeatureDataset, StaleCacheError, _read_entry, _read_manifest
+from ..store import file_record, sha256_file, verify_file
+from .feature_dataset import (MANIFEST_NAME, DemoFeatureDataset, StaleCacheError, _read_entry, _read_manifest,
+                              tensors_sha256)
 
 logger = logging.getLogger(__name__)
 
@@ -74,12 +75,7 @@ def find_episodes(root: PathLike) -> List[Path]:
 
 def state_dict_sha256(module: nn.Module) -> str:
     """sha256 over every tensor's name, dtype, shape and bytes, in key order."""
-    h = hashlib.sha256()
-    for k, t in sorted(module.state_dict().items()):
-        t = t.detach()
-        h.update(f"{k}|{t.dtype}|{tuple(t.shape)}\n".encode())
-        h.update(t.to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy())
-    return h.hexdigest()
+    return tensors_sha256(module.state_dict())
 
 
 def _weights_version(module: nn.Module) -> Tuple:
@@ -257,9 +253,25 @@ class FeatureCache:
                 out.append(f"{p}: the input no longer exists")
             elif entry.get("input") != input_fingerprint(p, self.inputs):
                 out.append(f"{p}: the input changed since it was cached")
-            elif not (self.cache_dir / entry["file"]).is_file():
-                out.append(f"{p}: its feature file {entry['file']} is missing")
+            else:
+                bad = self._entry_problem(entry)
+                if bad is not None:
+                    out.append(f"{p}: its feature file {bad}")
         return out
+
+    def _entry_problem(self, entry: Mapping[str, Any]) -> Optional[str]:
+        """Why a manifest entry's feature file cannot be served (``None``: it is what was written)."""
+        path = self.cache_dir / str(entry.get("file", ""))
+        if not entry.get("file") or not path.is_file():
+            return f"{entry.get('file')} is missing"
+        record = entry.get("record")
+        if not isinstance(record, dict):
+            return None  # written before files were recorded; its own tensors_sha256 is checked on read
+        try:
+            verify_file(path, record)  # size always; sha256 when its stat changed
+        except (OSError, ValueError) as e:
+            return f"{entry['file']} is damaged ({e})"
+        return None
 
     def _stale_error(self, reasons: List[str]) -> StaleCacheError:
         listed = "\n  - ".join(reasons)
@@ -303,9 +315,13 @@ class FeatureCache:
                 raise FileNotFoundError(f"no episode at {p}")
             fp = input_fingerprint(p, self.inputs)
             entry = m["episodes"].get(str(p))
-            if entry is not None and entry.get("input") == fp and (self.cache_dir / entry["file"]).is_file():
+            bad = self._entry_problem(entry) if entry is not None and entry.get("input") == fp else "stale"
+            if bad is None:
                 report.reused.append(str(p))
                 continue
+            if bad != "stale":  # only this entry is recomputed; the rest of the cache stays
+                logger.warning("feature file of %s %s: recomputing it", p, bad)
+                report.stale.append(f"{p}: its feature file {bad}")
             found = self._recover_entry(p, fp, khash)
             if found is not None:  # written by a build that died before it updated the manifest
                 m["episodes"][str(p)] = found
@@ -338,8 +354,8 @@ class FeatureCache:
                 name = self._entry_file(p)
                 save_safetensors_atomic(tensors, self.cache_dir / name, {
                     "stp_hub_feature_cache": str(FORMAT_VERSION), "key_hash": khash, "source": str(p),
-                    "input": json.dumps(fp, sort_keys=True)})
-                m["episodes"][str(p)] = _entry(name, fp, tensors)
+                    "input": json.dumps(fp, sort_keys=True), "tensors_sha256": tensors_sha256(tensors)})
+                m["episodes"][str(p)] = {**_entry(name, fp, tensors), "record": file_record(self.cache_dir / name)}
                 report.computed.append(str(p))
                 bar.update(1)
             pending.clear()
@@ -383,10 +399,12 @@ class FeatureCache:
                 meta = f.metadata() or {}
                 if meta.get("key_hash") != khash or json.loads(meta.get("input", "null")) != fp:
                     return None
-                shapes = {k: tuple(f.get_slice(k).get_shape()) for k in f.keys()}
+                tensors = {k: f.get_tensor(k) for k in f.keys()}
+            if meta.get("tensors_sha256") != tensors_sha256(tensors):  # damaged since it was written
+                return None
         except Exception:  # unreadable or torn: recompute it
             return None
-        return _entry(name, fp, shapes)
+        return {**_entry(name, fp, tensors), "record": file_record(path)}
 
     def _remove_files(self, m: Mapping[str, Any], keep: Iterable[str]) -> None:
         keep = set(keep)
@@ -435,7 +453,20 @@ class FeatureCache:
             self.build(m["order"])
         m = self.read_manifest()
         assert m is not None
-        return [_read_entry(self.cache_dir, m["episodes"][src], _key_hash(self.key)) for src in m["order"]]
+        khash = _key_hash(self.key)
+        out = []
+        for src in m["order"]:
+            try:
+                out.append(_read_entry(self.cache_dir, m["episodes"][src], khash))
+            except StaleCacheError as e:  # damaged although its stat looked unchanged
+                if self.on_stale == "error":
+                    raise
+                logger.warning("%s; recomputing that episode", e)
+                m["episodes"].pop(src, None)
+                self._write_manifest(m)
+                self.build(m["order"])
+                out.append(_read_entry(self.cache_dir, self.read_manifest()["episodes"][src], khash))  # type: ignore[index]
+        return out
 
     def dataset(self, frames: int = 1, **kwargs: Any) -> "DemoFeatureDataset":
         """A :class:`DemoFeatureDataset` over the (checked) cache."""

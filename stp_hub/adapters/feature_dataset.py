@@ -46,16 +46,40 @@ def _read_manifest(cache_dir: Path) -> Optional[Dict[str, Any]]:
     return m if isinstance(m, dict) and isinstance(m.get("episodes"), dict) else None
 
 
+def tensors_sha256(tensors: Mapping[str, torch.Tensor]) -> str:
+    """sha256 over every tensor's name, dtype, shape and bytes, in key order.
+
+    A feature file records it in its own metadata, so a file is checked against what it
+    claims even when the manifest that lists it is gone.
+    """
+    import hashlib
+
+    h = hashlib.sha256()
+    for k, t in sorted(tensors.items()):
+        t = t.detach()
+        h.update(f"{k}|{t.dtype}|{tuple(t.shape)}\n".encode())
+        h.update(t.to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy())
+    return h.hexdigest()
+
+
 def _read_entry(cache_dir: Path, entry: Mapping[str, Any], key_hash: Optional[str]) -> Dict[str, torch.Tensor]:
     from safetensors import safe_open
 
     path = cache_dir / entry["file"]
-    with safe_open(str(path), framework="pt") as f:
-        meta = f.metadata() or {}
-        if key_hash is not None and meta.get("key_hash") != key_hash:
-            raise StaleCacheError(f"{path} was written for another encoder/data config than its manifest says; "
-                                  "delete the cache folder and build it again")
-        return {k: f.get_tensor(k) for k in f.keys()}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            meta = f.metadata() or {}
+            tensors = {k: f.get_tensor(k) for k in f.keys()}
+    except Exception as e:  # noqa: BLE001 -- safetensors raises its own error types for torn files
+        raise StaleCacheError(f"{path} is not a readable feature file ({type(e).__name__}: {e}); build the cache "
+                              "again (FeatureCache(...).build(episodes) recomputes only this episode)") from None
+    if key_hash is not None and meta.get("key_hash") != key_hash:
+        raise StaleCacheError(f"{path} was written for another encoder/data config than its manifest says; "
+                              "delete the cache folder and build it again")
+    if "tensors_sha256" in meta and meta["tensors_sha256"] != tensors_sha256(tensors):
+        raise StaleCacheError(f"{path} is damaged: its tensors no longer match the hash it recorded; build the "
+                              "cache again (FeatureCache(...).build(episodes) recomputes only this episode)")
+    return tensors
 
 
 # ---------------------------------------------------------------------------- dataset

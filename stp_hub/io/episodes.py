@@ -136,6 +136,11 @@ def _check_frames(a: np.ndarray, where: str, *, allow_float: bool) -> np.ndarray
     if a.dtype == np.uint8:
         return a
     if allow_float and np.issubdtype(a.dtype, np.floating):
+        lo, hi = float(np.min(a)), float(np.max(a))  # NaN propagates, and fails the range check
+        if not (lo >= 0.0 and hi <= 1.0):
+            raise EpisodeError(f"{where}: float images must hold values in [0, 1], got [{lo:.4g}, {hi:.4g}]"
+                               f"{' (looks like 0-255: store uint8)' if hi > 2 else ''}; the contract is uint8 "
+                               "(0-255)")
         _deprecated(f"{where}: float images (dtype {a.dtype}); the contract is uint8, e.g. "
                     "(x * 255).round().astype(np.uint8)")
         return a
