@@ -43,8 +43,14 @@ from .._atomic import atomic_write_bytes, remove_stale_temp_files
 from ..io.episodes import EPISODE_SUFFIXES, FOLDER_ARRAYS, Episode, read_episode
 from ..io.images import IMAGE_EXTENSIONS, image_files, natural_key
 from ..store import file_record, sha256_file, verify_file
-from .feature_dataset import (MANIFEST_NAME, DemoFeatureDataset, StaleCacheError, _read_entry, _read_manifest,
-                              tensors_sha256)
+from .feature_dataset import (
+    MANIFEST_NAME,
+    DemoFeatureDataset,
+    StaleCacheError,
+    _read_entry,
+    _read_manifest,
+    tensors_sha256,
+)
 
 logger = logging.getLogger(__name__)
 
