@@ -20,7 +20,7 @@ def _parser() -> argparse.ArgumentParser:
                                  "(CortexBench) on MuJoCo 3 simulators.")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run (or resume) the protocol for one suite and task")
-    r.add_argument("--suite", required=True, help="metaworld (complete), dmcontrol, adroit, franka-kitchen")
+    r.add_argument("--suite", required=True, help="metaworld (complete, scripted-expert demos); dmcontrol, adroit, franka-kitchen (demos from files)")
     r.add_argument("--task", required=True, help="e.g. button-press-topdown-v3")
     r.add_argument("--model", action="append", required=True, metavar="SRC",
                    help="anything load_stp accepts, or proprio-only; repeat for several")

@@ -181,7 +181,7 @@ class PixelObservation(gymnasium.Wrapper):
         return apply_flip(img, self._flip)
 
     def _observe(self, state: Any, info: Dict[str, Any]) -> Dict[str, np.ndarray]:
-        info["state"] = np.asarray(state)
+        info["state"] = state if isinstance(state, dict) else np.asarray(state)
         obs: Dict[str, np.ndarray] = {}
         if self._with_image:
             t0 = time.perf_counter()

@@ -52,6 +52,12 @@ class Preset:
     extra: str = "eval"
     status: str = "complete"
     notes: Tuple[str, ...] = field(default_factory=tuple)
+    #: Fields that differ for one task of the family, e.g. Adroit relocate's longer horizon.
+    per_task: Dict[str, Dict[str, Any]] = field(default_factory=dict)
+
+    def for_task(self, task: str) -> "Preset":
+        """This preset with ``per_task[task]`` applied."""
+        return replace(self, **self.per_task.get(task, {}))
 
     def to_dict(self) -> Dict[str, Any]:
         return asdict(self)
@@ -95,12 +101,14 @@ PRESETS: Dict[str, Preset] = {
         demos=100, cameras=("0",), image_size=(256, 256), proprio=None, history=3, fuse="flare",
         base_seeds=(100, 200, 300), episodes=25, epochs=100, eval_every=5, batch_size=256, lr=1e-3,
         horizon=1000, metric="return/10", success_rule="final", demo_source="files", package="dm_control",
-        extra="dmc", status="demos from files; no env factory in this release",
+        extra="dmc", status="env + eval loop; demos from files (no scripted experts)",
         notes=("No scripted experts: demos come from files (CortexBench's dmc-expert pickles or this project's "
                "episodes) via --demos-from.",
-               "CortexBench reaches DMC through dmc2gym (gym, mujoco-py era); the env factory for dm_control's "
-               "own suite is not in this release, so `stp-eval run --suite dmcontrol` trains from demo files "
-               "and stops before rollouts with an error naming this.")),
+               "CortexBench reaches DMC through dmc2gym; here dm_control's suite is adapted directly (one "
+               "control step per action, 1000 steps, camera id 0). dmc2gym's frame skip in CortexBench's "
+               "registration was not verified.",
+               "Score: the mean return over trajectories divided by 1000 in results.json (x100 in tables: "
+               "the paper's return / 10).")),
     "adroit": Preset(
         suite="adroit",
         tasks=("AdroitHandPen-v1", "AdroitHandRelocate-v1"),
@@ -108,22 +116,34 @@ PRESETS: Dict[str, Preset] = {
         demos=100, cameras=("vil_camera",), image_size=(256, 256), proprio=(0, 24), history=1, fuse="flare",
         base_seeds=(100, 200, 300), episodes=25, epochs=100, eval_every=5, batch_size=256, lr=1e-3,
         horizon=100, metric="success", success_rule="any", demo_source="files", package="gymnasium_robotics",
-        extra="robotics", status="demos from files; no env factory in this release",
+        extra="robotics", status="env + eval loop; demos from files (no scripted experts)",
+        per_task={"AdroitHandRelocate-v1": {"proprio": (0, 30), "horizon": 200}},
         notes=("History 1 as in the paper's table (CortexBench's Adroit config has history_window 3).",
-               "Proprio: pen uses state[:24], relocate state[:30] (CortexBench get_proprioception).",
-               "gymnasium-robotics' v1 hands replace mj_envs' v0 ones; vil_camera must exist in their model.")),
+               "Proprio: pen uses state[:24], relocate state[:30] (CortexBench get_proprioception); horizons "
+               "100 (pen) and 200 (relocate) as mj_envs' v0 tasks.",
+               "gymnasium-robotics' v1 hands replace mj_envs' v0 ones (same hands, MuJoCo 3); vil_camera is in "
+               "their models.",
+               "Success: info['success'] at any step (CortexBench's evaluate_success asks for the goal held for "
+               "more than 20-25 steps; not reproduced).",
+               "No scripted experts: demos from files (--demos-from); CortexBench's v0 pickles were rendered by "
+               "mujoco-py and their state layout is v0's.")),
     "franka-kitchen": Preset(
         suite="franka-kitchen",
         tasks=("microwave", "slide cabinet", "hinge cabinet", "bottom burner", "light switch"),
         paper_tasks=("kitchen_micro_open-v3", "kitchen_sdoor_open-v3", "kitchen_ldoor_open-v3",
                      "kitchen_knob1_on-v3", "kitchen_light_on-v3"),
-        demos=25, cameras=("left_cap2", "right_cap2"), image_size=(224, 224), proprio=(0, 9), history=1,
+        demos=25, cameras=("left_cap", "right_cap"), image_size=(224, 224), proprio=(0, 9), history=1,
         fuse="flare", base_seeds=(123, 124, 125), episodes=50, epochs=480, eval_every=20, batch_size=32, lr=1e-3,
         horizon=50, metric="success", success_rule="any", demo_source="files", package="gymnasium_robotics",
-        extra="robotics", status="demos from files; no env factory in this release",
+        extra="robotics", status="env + eval loop; demos from files (no scripted experts)",
         notes=("R3M's Franka-Kitchen (MuJoCo 2.1, d4rl kitchen) is replaced by gymnasium-robotics' FrankaKitchen-v1 "
-               "with one task in tasks_to_complete; its cameras differ from R3M's left_cap2/right_cap2.",
-               "The score is the mean over the two cameras, each a separate run (paper: averaged over views).")),
+               "with one task in tasks_to_complete (R3M kitchen_micro_open, sdoor_open, ldoor_open, knob1_on, "
+               "light_on -> microwave, slide cabinet, hinge cabinet, bottom burner, light switch).",
+               "Cameras: FrankaKitchen-v1 has left_cap and right_cap (R3M's model had left_cap2/right_cap2); "
+               "proprio: the 9 robot joint positions.",
+               "The paper averages over the two cameras: run each with --camera into its own --out and compare "
+               "with stp-eval report.",
+               "Success: the task in info['episode_task_completions'] at any step.")),
     "trifinger": Preset(
         suite="trifinger",
         tasks=("reach_cube", "move_cube"), paper_tasks=("reach_cube", "move_cube"),
@@ -159,9 +179,7 @@ def suite_name(name: str) -> str:
 def get_preset(suite: str, task: Optional[str] = None) -> Preset:
     """The preset of ``suite``; ``task`` (if given) must be one of its tasks or a task of its package."""
     p = PRESETS[suite_name(suite)]
-    if task is not None and task not in p.tasks and task not in p.paper_tasks and p.suite != "metaworld":
-        raise EvaluationError(f"unknown {p.suite} task {task!r}; the paper's tasks are {list(p.tasks)}")
-    return p
+    return p if task is None else p.for_task(task)
 
 
 __all__ = ("Preset", "PRESETS", "PAPER_SCORES", "get_preset", "suite_name")

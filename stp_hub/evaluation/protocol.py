@@ -78,26 +78,38 @@ def slug(model: str) -> str:
 
 
 # ---------------------------------------------------------------------------- suites
-def suite_module(suite: str) -> Any:
-    """The module that builds ``suite``'s envs, or a one-line error naming what is missing."""
+def suite_module(suite: str) -> Tuple[Any, Any]:
+    """``(make_env, expert)`` of ``suite`` (``expert`` is ``None`` without scripted experts).
+
+    Raises a one-line error naming the extra to install, or saying the suite is not offered.
+    """
     import importlib
 
     p = get_preset(suite)
+    if p.suite == "trifinger":
+        raise EvaluationError(f"trifinger: {p.status}")
     try:
         importlib.import_module(p.package)
     except ImportError:
         raise SuiteUnavailableError(f"the {p.suite} suite needs the {p.package} package: "
                                     f"pip install \"stp-hub[{p.extra}]\"") from None
-    if p.suite != "metaworld":
-        raise EvaluationError(f"{p.suite}: {p.status}; MetaWorld is the complete suite in this release "
-                              "(stp-eval presets lists what each suite offers)")
-    from .suites import metaworld
+    if p.suite == "metaworld":
+        from .suites import metaworld
 
-    return metaworld
+        return metaworld.make_env, metaworld.expert
+    if p.suite == "dmcontrol":
+        from .suites import dmcontrol
+
+        return dmcontrol.make_env, None
+    from .suites import robotics
+
+    return (robotics.make_adroit if p.suite == "adroit" else robotics.make_kitchen), None
 
 
 def _check_task(cfg: RunConfig) -> None:
-    if cfg.preset.suite == "metaworld":
+    """An unknown task fails before any demo is recorded or model loaded."""
+    suite = cfg.preset.suite
+    if suite == "metaworld":
         from .suites import metaworld
 
         known = metaworld.tasks()
@@ -106,15 +118,23 @@ def _check_task(cfg: RunConfig) -> None:
             hint = f" (did you mean {close[0]!r}?)" if close else ""
             raise EvaluationError(f"unknown MetaWorld task {cfg.task!r}{hint}; the paper's five are "
                                   f"{', '.join(cfg.preset.tasks)}")
+    elif suite in ("adroit", "franka-kitchen"):
+        from .suites import robotics
+
+        known = sorted(robotics.ADROIT_PROPRIO) if suite == "adroit" else list(robotics.KITCHEN_TASKS)
+        if cfg.task not in known:
+            raise EvaluationError(f"unknown {suite} task {cfg.task!r}; choose one of {known}")
+    elif suite == "dmcontrol" and (cfg.task.count("-") < 1):
+        raise EvaluationError(f"DMControl tasks are named domain-task (e.g. walker-walk), got {cfg.task!r}")
 
 
 def _env_factory(cfg: RunConfig, image: bool) -> Any:
-    mod = suite_module(cfg.preset.suite)
+    make_env, _ = suite_module(cfg.preset.suite)
     p = cfg.preset
     proprio = slice(*p.proprio) if p.proprio else None
 
     def make() -> Any:
-        env = mod.make_env(cfg.task, camera=cfg.camera or p.cameras[0], size=tuple(p.image_size), horizon=p.horizon,
+        env = make_env(cfg.task, camera=cfg.camera or p.cameras[0], size=tuple(p.image_size), horizon=p.horizon,
                            proprio=proprio, image=image, fast_render=cfg.fast_render)
         return env
 
@@ -130,14 +150,15 @@ def demo_paths(cfg: RunConfig) -> List[Path]:
     if cfg.demos_from is not None:
         from .demo_files import load_demos
 
-        paths = load_demos(cfg.demos_from, cfg.out / "demos" / p.suite / cfg.task / "imported", limit=p.demos)
+        paths = load_demos(cfg.demos_from, cfg.out / "demos" / p.suite / cfg.task / "imported", limit=p.demos,
+                           proprio=slice(*p.proprio) if p.proprio else None)
         if len(paths) < p.demos:
             tqdm.write(f"stp-eval: {len(paths)} demos in {cfg.demos_from} (the preset asks for {p.demos})")
         return paths
-    if p.demo_source != "expert":
+    if p.demo_source != "expert" or suite_module(p.suite)[1] is None:
         raise EvaluationError(f"{p.suite} has no scripted experts: give demos with --demos-from PATH "
                               "(a folder of episodes or a CortexBench .pickle)")
-    mod = suite_module(p.suite)
+    _, expert = suite_module(p.suite)
     from .record import record_episodes
 
     cam = cfg.camera or p.cameras[0]
@@ -145,7 +166,7 @@ def demo_paths(cfg: RunConfig) -> List[Path]:
     folder = cfg.out / "demos" / p.suite / cfg.task / f"{cam}-{h}x{w}-T{p.horizon}{'-fast' if cfg.fast_render else ''}"
     env = _env_factory(cfg, image=True)()
     try:
-        report = record_episodes(env, mod.expert(cfg.task), p.demos, folder,
+        report = record_episodes(env, expert(cfg.task), p.demos, folder,
                                  seeds=[p.demo_seed + i for i in range(p.demos)],
                                  meta={"suite": p.suite, "task": cfg.task, "camera": cam, "size": [h, w],
                                        "horizon": p.horizon, "fast_render": cfg.fast_render, "policy": "expert"},

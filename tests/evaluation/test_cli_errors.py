@@ -54,11 +54,16 @@ def test_no_gl_names_the_fix(tmp_path):
     _one_line_error(out, "cannot render offscreen", "MUJOCO_GL=egl")
 
 
+def test_an_unsupported_suite_says_so(tmp_path):
+    _one_line_error(_cli(*RUN, str(tmp_path), "--suite", "trifinger", "--task", "move_cube"), "trifinger",
+                    "not supported")
+
+
 @pytest.mark.slow
-def test_suite_without_an_env_factory_says_so(tmp_path):
-    pytest.importorskip("dm_control")
-    out = _cli(*RUN, str(tmp_path), "--suite", "dmcontrol", "--task", "walker-walk")
-    _one_line_error(out, "dmcontrol", "MetaWorld is the complete suite")
+def test_a_suite_without_experts_asks_for_demo_files(tmp_path):
+    pytest.importorskip("gymnasium_robotics")
+    out = _cli(*RUN, str(tmp_path), "--suite", "adroit", "--task", "AdroitHandPen-v1", env={"MUJOCO_GL": "egl"})
+    _one_line_error(out, "no scripted experts", "--demos-from")
 
 
 def test_bad_flag_value(tmp_path):

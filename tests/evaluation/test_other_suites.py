@@ -1,0 +1,62 @@
+"""DMControl, Adroit and Franka-Kitchen: they render headless, and the protocol runs on demos from files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.evaluation.test_protocol import _cli
+
+pytestmark = pytest.mark.slow
+
+CASES = [("dm_control", "dmcontrol", "walker-walk"), ("gymnasium_robotics", "adroit", "AdroitHandPen-v1"),
+         ("gymnasium_robotics", "franka-kitchen", "microwave")]
+
+
+def _make(suite, task, horizon):
+    from stp_hub.evaluation.presets import get_preset
+    from stp_hub.evaluation.protocol import suite_module
+
+    p = get_preset(suite, task)
+    make_env, expert = suite_module(suite)
+    assert expert is None
+    return make_env(task, camera=p.cameras[0], size=(32, 32), horizon=horizon,
+                    proprio=slice(*p.proprio) if p.proprio else None)
+
+
+@pytest.mark.parametrize("package, suite, task", CASES)
+def test_the_env_renders_and_is_seeded(package, suite, task):
+    pytest.importorskip(package)
+    env = _make(suite, task, horizon=3)
+    try:
+        a, _ = env.reset(seed=5)
+        b, _ = env.reset(seed=5)
+        assert a["image"].shape == (32, 32, 3) and a["image"].dtype == np.uint8 and a["image"].std() > 1
+        np.testing.assert_array_equal(a["image"], b["image"])  # the same seed, the same first frame
+        obs, reward, term, trunc, info = env.step(env.action_space.sample())
+        assert np.isfinite(reward) and ("success" in info) == (suite != "dmcontrol")
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("package, suite, task", CASES)
+def test_the_protocol_runs_on_demo_files(package, suite, task, tiny_model, tmp_path):
+    pytest.importorskip(package)
+    from stp_hub.evaluation import record_episodes
+
+    env = _make(suite, task, horizon=6)
+    rng = np.random.default_rng(0)
+    try:
+        record_episodes(env, lambda obs, info: rng.uniform(-1, 1, env.action_space.shape), 2, tmp_path / "demos",
+                        progress=False)
+    finally:
+        env.close()
+    model = "proprio-only" if suite != "dmcontrol" else str(tiny_model)
+    out = _cli("run", "--suite", suite, "--task", task, "--model", model, "--out", str(tmp_path / "run"),
+               "--demos-from", str(tmp_path / "demos"), "--seeds", "100", "--episodes", "1", "--epochs", "1",
+               "--eval-every", "1", "--horizon", "6", "--size", "32", "32", "--num-envs", "1", "--no-progress")
+    assert out.returncode == 0, out.stderr[-3000:]
+    [cell] = json.loads((tmp_path / "run" / "results.json").read_text())["cells"].values()
+    assert cell["suite"] == suite and len(cell["success"]) == 1 and np.isfinite(cell["max_success"])
