@@ -121,9 +121,9 @@ def _check_task(cfg: RunConfig) -> None:
     elif suite in ("adroit", "franka-kitchen"):
         from .suites import robotics
 
-        known = sorted(robotics.ADROIT_PROPRIO) if suite == "adroit" else list(robotics.KITCHEN_TASKS)
-        if cfg.task not in known:
-            raise EvaluationError(f"unknown {suite} task {cfg.task!r}; choose one of {known}")
+        names = sorted(robotics.ADROIT_PROPRIO) if suite == "adroit" else sorted(robotics.KITCHEN_TASKS)
+        if cfg.task not in names:
+            raise EvaluationError(f"unknown {suite} task {cfg.task!r}; choose one of {names}")
     elif suite == "dmcontrol" and (cfg.task.count("-") < 1):
         raise EvaluationError(f"DMControl tasks are named domain-task (e.g. walker-walk), got {cfg.task!r}")
 
