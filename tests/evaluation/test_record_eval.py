@@ -10,19 +10,23 @@ from tests.evaluation.conftest import TASK, make
 pytestmark = pytest.mark.slow
 
 
-@pytest.fixture(scope="module")
-def demos(tmp_path_factory):
+def _record(out):
+    """Three expert demos (seeds 10-12) into ``out``."""
     from stp_hub.evaluation import record_episodes
     from stp_hub.evaluation.suites import metaworld
 
-    out = tmp_path_factory.mktemp("demos")
     env = make("top_cap2", horizon=150)
     try:
-        report = record_episodes(env, metaworld.expert(TASK), 3, out, seeds=[10, 11, 12], meta={"task": TASK},
-                                 progress=False)
+        return record_episodes(env, metaworld.expert(TASK), 3, out, seeds=[10, 11, 12], meta={"task": TASK},
+                               progress=False)
     finally:
         env.close()
-    return out, report
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    out = tmp_path_factory.mktemp("demos")
+    return out, _record(out)
 
 
 def test_scripted_experts_solve_the_recorded_demos(demos):
@@ -39,17 +43,9 @@ def test_scripted_experts_solve_the_recorded_demos(demos):
 
 
 def test_recording_again_reuses_finished_episodes(demos):
-    from stp_hub.evaluation import record_episodes
-    from stp_hub.evaluation.suites import metaworld
-
     out, first = demos
     before = [p.stat().st_mtime_ns for p in first.paths]
-    env = make("top_cap2", horizon=150)
-    try:
-        again = record_episodes(env, metaworld.expert(TASK), 3, out, seeds=[10, 11, 12], meta={"task": TASK},
-                                progress=False)
-    finally:
-        env.close()
+    again = _record(out)
     assert again.recorded == [] and len(again.reused) == 3
     assert [p.stat().st_mtime_ns for p in again.paths] == before
 
