@@ -198,8 +198,10 @@ def test_from_pretrained_is_strict(enc_file, tmp_path):
         save_file(sd, str(bad / "model.safetensors"))
         with pytest.raises(CheckpointError, match=what):
             STPEncoder.from_pretrained(bad)
-    with pytest.raises(ValueError, match="force_download"):
-        STPEncoder.from_pretrained(good, force_download=True)
+    # force_download is honoured (issue 9: the mixin as huggingface_hub intends); a local folder has
+    # nothing to download, so it loads the same weights.
+    forced = STPEncoder.from_pretrained(good, force_download=True)
+    assert all(torch.equal(a, b) for a, b in zip(forced.state_dict().values(), load_stp(good).state_dict().values()))
 
 
 def test_push_to_hub_uploads_the_save_pretrained_folder(enc_file, tmp_path, monkeypatch, tiny_variant):
