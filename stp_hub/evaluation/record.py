@@ -17,6 +17,7 @@ from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Union
 
 import numpy as np
 
+from .._atomic import remove_stale_temp_files
 from ..io.episodes import Episode, EpisodeError, read_episode, write_episode
 from .errors import EvaluationError
 
@@ -87,6 +88,7 @@ def record_episodes(env: Any, policy: Policy, n: int, out_dir: PathLike, *, seed
         raise EvaluationError(f"{len(seeds)} seeds for {n} episodes")
     out = Path(out_dir).expanduser()
     out.mkdir(parents=True, exist_ok=True)
+    remove_stale_temp_files(out)  # what a killed recording was writing
     base_meta = json.loads(json.dumps(dict(meta or {})))  # JSON-clean copy
     report = RecordReport()
     bar = tqdm(total=n, desc=f"recording {base_meta.get('task', 'episodes')}", unit="episode", disable=not progress)
