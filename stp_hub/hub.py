@@ -10,6 +10,7 @@ nothing about tensors; ``checkpoints`` writes the files it hands out slots for.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 import os
@@ -98,14 +99,30 @@ def content_sha256(path: PathLike, cache_dir: Optional[PathLike] = None) -> str:
     key = f"{path}|{_stat_key(path)}"
     with _memo_lock:
         memo = _read_json(memo_file)
-        if key in memo:
-            return memo[key]
+        digest = _memo_value(key, memo.get(key))
+        if digest is not None:
+            return digest
     digest = sha256_file(path)
     with _memo_lock:
         memo = _read_json(memo_file)
-        memo[key] = digest
+        memo[key] = f"{digest}:{_memo_check(key, digest)}"
         _write_json_atomic(memo_file, dict(list(memo.items())[-512:]))
     return digest
+
+
+def _memo_check(key: str, digest: str) -> str:
+    return hashlib.sha256(f"{key}\0{digest}".encode()).hexdigest()[:16]
+
+
+def _memo_value(key: str, value: object) -> Optional[str]:
+    """A memoised digest, if its entry is intact: each records a check of (key, digest), so a
+    flipped bit (or an entry of the old, unchecked format) is recomputed, never trusted."""
+    if not isinstance(value, str):
+        return None
+    digest, _, check = value.partition(":")
+    if _SHA256.match(digest) and check == _memo_check(key, digest):
+        return digest
+    return None
 
 
 def _read_json(path: Path) -> Dict:
@@ -140,6 +157,69 @@ def hub_blob_etag(path: Path) -> Optional[str]:
 
 
 # ---------------------------------------------------------------------------- hub downloads
+#: An endpoint found unreachable is not probed again for this long (one wait per load, not per file).
+_UNREACHABLE_TTL_S = 60.0
+_UNREACHABLE: Dict[str, float] = {}
+
+
+class _Unreachable(Exception):
+    """The hub did not answer a metadata request within the timeout (or could not be connected to)."""
+
+
+def _probe(repo_id: str, filename: str, revision: Optional[str], token: Union[str, bool, None]) -> None:
+    """One metadata request, bounded by ``HF_HUB_ETAG_TIMEOUT`` and never retried.
+
+    huggingface_hub retries a failed metadata request with a 60 s timeout and exponential
+    backoff (minutes against a black-holed endpoint); this request decides first whether the
+    hub answers at all. A refused, unresolvable or silent endpoint raises :class:`_Unreachable`
+    (the caller then uses the local cache); a 5xx or 429 answer is reported at once; any other
+    HTTP answer (404, bad revision, ...) is left to ``hf_hub_download``'s typed errors.
+    """
+    from huggingface_hub import constants, get_hf_file_metadata, hf_hub_url
+    from huggingface_hub.errors import HfHubHTTPError
+
+    url = hf_hub_url(repo_id, filename, revision=revision)
+    try:
+        get_hf_file_metadata(url, timeout=constants.HF_HUB_ETAG_TIMEOUT, token=token, retry_on_errors=False)
+    except HfHubHTTPError as e:
+        status = getattr(getattr(e, "response", None), "status_code", None)
+        if status is not None and (status >= 500 or status in (408, 429)):
+            raise WeightsUnavailableError(
+                f"the hub at {constants.ENDPOINT} answered HTTP {status} for {repo_id}/{filename} (a server-side "
+                "problem, not yours): retry later, or load a local copy, e.g. load_stp('/path/to/file')") from None
+    except Exception as e:  # noqa: BLE001 -- connect/read timeouts, refused, DNS: all mean "not reachable"
+        raise _Unreachable(" ".join(str(e).split())[:200] or type(e).__name__) from None
+
+
+def _hf_download(repo_id: str, filename: str, *, revision: Optional[str], cache_dir: Optional[PathLike],
+                 local_files_only: bool, token: Union[str, bool, None], force_download: bool = False) -> str:
+    """``hf_hub_download`` with every network wait bounded (see :func:`_probe`).
+
+    Unreachable: the cached copy if there is one, else ``LocalEntryNotFoundError`` (which the
+    callers turn into the offline paragraph). Timeouts: ``HF_HUB_ETAG_TIMEOUT`` for metadata,
+    ``HF_HUB_DOWNLOAD_TIMEOUT`` per read while downloading (huggingface_hub's settings).
+    """
+    import time
+
+    from huggingface_hub import constants, hf_hub_download
+
+    if not local_files_only and not hf_offline(None):
+        seen = _UNREACHABLE.get(constants.ENDPOINT)
+        if seen is not None and time.monotonic() - seen < _UNREACHABLE_TTL_S:
+            local_files_only = True  # found unreachable moments ago: do not wait for it again
+        else:
+            try:
+                _probe(repo_id, filename, revision, token)
+            except _Unreachable as e:
+                logger.info("the hub at %s could not be reached (%s); looking in the local cache",
+                               constants.ENDPOINT, e)
+                _UNREACHABLE[constants.ENDPOINT] = time.monotonic()
+                local_files_only = True
+    return hf_hub_download(repo_id, filename, revision=revision, cache_dir=_hf_dir(cache_dir),
+                           local_files_only=local_files_only, token=token, etag_timeout=constants.HF_HUB_ETAG_TIMEOUT,
+                           force_download=force_download and not local_files_only)
+
+
 def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
                     local_files_only: Optional[bool] = None, token: Union[str, bool, None] = None,
                     what: str = "the pretrained weights", force_download: bool = False) -> ResolvedFile:
@@ -148,7 +228,6 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
     The encoder-only file is tried first and the full file is the fallback, online and
     offline alike. Raises :class:`WeightsUnavailableError` with one readable paragraph.
     """
-    from huggingface_hub import hf_hub_download
     from huggingface_hub.errors import (
         EntryNotFoundError,
         HfHubHTTPError,
@@ -162,9 +241,8 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
     tried: List[Tuple[str, str]] = []
     for filename in source.filenames:
         try:
-            path = hf_hub_download(source.repo_id, filename, revision=source.revision, cache_dir=_hf_dir(cache_dir),
-                                   local_files_only=cache_only, token=token,
-                                   force_download=force_download and not cache_only)
+            path = _hf_download(source.repo_id, filename, revision=source.revision, cache_dir=cache_dir,
+                                local_files_only=cache_only, token=token, force_download=force_download)
         except LocalEntryNotFoundError:
             if offline or cache_only:
                 tried.append((filename, "not in the local cache"))
@@ -225,16 +303,15 @@ def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Option
                      token: Union[str, bool, None] = None, optional: Sequence[str] = (),
                      force_download: bool = False) -> Dict[str, Path]:
     """Download a set of files of one repo (``hf-hub:owner/repo`` sources); all or nothing."""
-    from huggingface_hub import hf_hub_download
     from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 
     out: Dict[str, Path] = {}
     source = HubSource(repo_id, tuple(filenames), revision or "main")
     for name in list(filenames) + list(optional):
         try:
-            out[name] = Path(hf_hub_download(repo_id, name, revision=source.revision, cache_dir=_hf_dir(cache_dir),
-                                             local_files_only=bool(local_files_only), token=token,
-                                             force_download=force_download and not local_files_only))
+            out[name] = Path(_hf_download(repo_id, name, revision=source.revision, cache_dir=cache_dir,
+                                          local_files_only=bool(local_files_only), token=token,
+                                          force_download=force_download))
         except LocalEntryNotFoundError:
             if name in optional:
                 continue
@@ -277,7 +354,6 @@ def verify_download(rf: ResolvedFile) -> bool:
 def refetch(rf: ResolvedFile, *, cache_dir: Optional[PathLike] = None, token: Union[str, bool, None] = None,
             local_files_only: Optional[bool] = None) -> ResolvedFile:
     """Download ``rf`` again with ``force_download=True`` (huggingface_hub replaces its cached copy)."""
-    from huggingface_hub import hf_hub_download
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
     if hf_offline(local_files_only):
@@ -287,8 +363,8 @@ def refetch(rf: ResolvedFile, *, cache_dir: Optional[PathLike] = None, token: Un
             "then downloads it afresh (force_download=True).")
     assert rf.repo_id is not None and rf.filename is not None  # from_hub, checked by the caller
     try:
-        path = Path(hf_hub_download(rf.repo_id, rf.filename, revision=rf.revision, cache_dir=_hf_dir(cache_dir),
-                                    token=token, force_download=True))
+        path = Path(_hf_download(rf.repo_id, rf.filename, revision=rf.revision, cache_dir=cache_dir,
+                                 local_files_only=False, token=token, force_download=True))
     except (LocalEntryNotFoundError, HfHubHTTPError) as e:
         raise WeightsUnavailableError(f"{rf.describe()} is bad in the cache and downloading it again failed: "
                                       f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None

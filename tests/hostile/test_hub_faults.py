@@ -50,7 +50,11 @@ def _run(endpoint_hub, hf_home, stp_cache, spec="vit-b16", kw=None, env=None, ti
 
     full_env = endpoint_hub.client_env(hf_home)
     full_env["STP_HUB_CACHE"] = str(stp_cache)
-    full_env.update(env or {})
+    for k, v in (env or {}).items():
+        if v is None:
+            full_env.pop(k, None)  # the client's default
+        else:
+            full_env[k] = v
     t0 = time.monotonic()
     proc = subprocess.run([sys.executable, "-c", LOAD, spec, json.dumps(kw if kw is not None else {"arch": ARCH})],
                           env=full_env, capture_output=True, text=True, timeout=timeout)
@@ -156,7 +160,7 @@ def test_black_hole_with_default_timeouts(tmp_path):
     hole = BlackHole()
     try:
         out = _run(_Endpoint(hole.url), tmp_path / "hf", tmp_path / "stp",
-                   env={"HF_HUB_ETAG_TIMEOUT": "", "HF_HUB_DOWNLOAD_TIMEOUT": ""}, timeout=200)
+                   env={"HF_HUB_ETAG_TIMEOUT": None, "HF_HUB_DOWNLOAD_TIMEOUT": None}, timeout=200)
     finally:
         hole.close()
     _assert_offline_paragraph(out, 30)
@@ -198,8 +202,8 @@ FILE_FAULTS = [
     case("bad_revision", "revision", "revision", expect="WeightsUnavailableError: the revision does not exist"),
     case("files_404", "files404", "holds none", expect="WeightsUnavailableError: the repo holds none of the files"),
     case("server_500", "500", "500", expect="WeightsUnavailableError: the server error, bounded, no retry storm"),
-    case("truncated", "truncate", "corrupt", expect="download verified against its ETag: corrupt, removed from the cache"),
-    case("corrupted", "corrupt", "corrupt", expect="download verified against its ETag: corrupt, removed from the cache"),
+    case("truncated", "truncate", "corrupt", expect="download verified against its ETag: corrupt; the next call loads"),
+    case("corrupted", "corrupt", "corrupt", expect="download verified against its ETag: corrupt; the next call loads"),
 ]
 
 
@@ -224,11 +228,13 @@ def test_hub_file_fault(fault, needle, tmp_path, tiny_pth):
     repos = {} if fault == "repo404" else {REPO: files}
     with FakeHub(repos) as hub:
         out = _run(hub, tmp_path / "hf", tmp_path / "stp", kw=kw, timeout=120)
-    assert out["rc"] == 3, out
-    assert needle.lower() in out["message"].lower(), out["message"]
-    assert out["wall"] <= 30 and "Traceback" not in out["stderr"], out
-    if fault in ("truncate", "corrupt"):
-        assert "removed from the cache" in out["message"]
+        assert out["rc"] == 3, out
+        assert needle.lower() in out["message"].lower(), out["message"]
+        assert out["wall"] <= 30 and "Traceback" not in out["stderr"], out
+        if fault in ("truncate", "corrupt"):  # the bad copy does not poison the next call
+            hub.set_file(REPO, "stp_vitb_encoder.pth", tiny_pth)
+            fixed = _run(hub, tmp_path / "hf", tmp_path / "stp", kw=kw, timeout=120)
+            assert fixed["rc"] == 0, fixed
 
 
 @outcome("hf-hub: repo missing model.safetensors: says what an hf-hub: source must hold")
