@@ -55,6 +55,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("runs/lerobot_example"))
     ap.add_argument("--stp-model", default="vit-b16", help="registry name, hf-hub:owner/repo, file or folder")
     ap.add_argument("--steps", type=int, default=30)
+    ap.add_argument("--eval-steps", type=int, default=50, help="gym-pusht episode length for lerobot-eval")
     a = ap.parse_args()
     bin_dir = Path(sys.executable).parent
     root, repo_id = a.out / "dataset", "local/stp_example"
@@ -73,7 +74,7 @@ def main() -> None:
 
     eval_dir = a.out / "eval"
     subprocess.run([str(bin_dir / "lerobot-eval"), f"--policy.path={policy_dir}", "--env.type=pusht",
-                    "--env.episode_length=50", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
+                    f"--env.episode_length={a.eval_steps}", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
                     f"--output_dir={eval_dir}"], check=True)
     overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
 

@@ -7,6 +7,7 @@ import math
 
 import pytest
 
+from stp_hub.adapters.cache import state_dict_sha256
 from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
 from .conftest import REPO
@@ -21,10 +22,10 @@ def test_example_trains_and_evaluates(lerobot_venv, tmp_path):
     folder = stp_hub.save_pretrained(enc, tmp_path / "stp_tiny")
     out = tmp_path / "run"
     lerobot_venv.run(["python", REPO / "examples" / "lerobot" / "train_act_stp.py", "--out", out,
-                      "--stp-model", folder, "--steps", "10"], timeout=600)
+                      "--stp-model", folder, "--steps", "10", "--eval-steps", "10"], timeout=600)
     summary = json.loads((out / "summary.json").read_text())
     assert summary["pusht_episodes"] == 1 and math.isfinite(summary["pusht_avg_sum_reward"])
     assert math.isfinite(summary["dataset_l1_error_20_steps"])
-    assert summary["stp_sha256"] == stp_hub.adapters.cache.state_dict_sha256(stp_hub.load_stp(folder))
+    assert summary["stp_sha256"] == state_dict_sha256(stp_hub.load_stp(folder))
     # the frozen encoder is referenced, not stored: the file is smaller than the encoder alone would be
     assert summary["model_safetensors_bytes"] > 0

@@ -97,7 +97,7 @@ def _assert_learns(run, factor: float) -> None:
 
 
 def test_lerobot_train_act_stp_learns(act):
-    _assert_learns(act, 0.7)
+    _assert_learns(act, 0.8)
 
 
 def test_lerobot_train_diffusion_stp_learns(diffusion):

@@ -163,8 +163,17 @@ def check_cameras(cameras: Dict[str, Tuple[int, int]], patch: int, cfg: STPOptio
 
 
 def load_policy_encoder(cfg: STPOptions) -> nn.Module:
-    """The policy's encoder in float32 on the CPU, its hash recorded in ``cfg`` or checked against it."""
+    """The policy's encoder in float32 on the CPU, its hash recorded in ``cfg`` or checked against it.
+
+    A local file or folder is recorded as an absolute path, so the saved policy reloads from any
+    working directory.
+    """
+    from stp_hub.sources import FileSource, FolderSource, parse_source
+
     try:
+        source = parse_source(cfg.stp_model)
+        if isinstance(source, (FileSource, FolderSource)):
+            cfg.stp_model = str(Path(source.path).resolve())
         enc = load_stp(cfg.stp_model, pretrained=cfg.stp_pretrained)
     except STPHubError as e:
         raise type(e)(f"{e} (the STP encoder of this policy, config field stp_model={cfg.stp_model!r})") from e

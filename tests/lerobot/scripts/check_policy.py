@@ -25,6 +25,7 @@ from lerobot_policy_stp.stp_features import encoder_prefixes
 from safetensors import safe_open
 
 import stp_hub
+from stp_hub.adapters.cache import state_dict_sha256
 
 
 def same_state(a: torch.nn.Module, b: torch.nn.Module) -> bool:
@@ -92,7 +93,7 @@ def main() -> None:
         "encoder_keys": len(enc_keys),
         "encoder_bytes_fp32": sum(t.numel() * 4 for k, t in sd.items() if k in enc_keys),
         "encoder_equals_source": all(torch.equal(sd[p + k], v) for p in prefixes for k, v in src_sd.items()),
-        "encoder_source_sha256": stp_hub.adapters.cache.state_dict_sha256(stp_hub.load_stp(p1.config.stp_model)),
+        "encoder_source_sha256": state_dict_sha256(stp_hub.load_stp(p1.config.stp_model)),
         "recorded_sha256": p1.config.stp_sha256,
         "encoder_frozen": all(not q.requires_grad for q in enc.parameters()) and not enc.training,
         "rollout": act1.tolist(),
