@@ -109,6 +109,7 @@ def test_reload_is_bit_identical(lerobot_venv, toy, request, which):
     run = request.getfixturevalue(which)
     r = _check(lerobot_venv, toy, run)
     assert r["type"] == {"act": "act_stp", "diffusion": "diffusion_stp"}[which]
+    assert r["resnets_built"] == 0, "building the policy constructed a ResNet"
     assert r["reload_state_equal"], "from_pretrained and make_policy gave different state dicts"
     assert r["reload_actions_equal"] and r["rollout_steps"] >= 8, "different actions for the same observations"
     assert r["actions_finite"]

@@ -176,7 +176,8 @@ def load_policy_encoder(cfg: STPOptions) -> nn.Module:
             cfg.stp_model = str(Path(source.path).resolve())
         enc = load_stp(cfg.stp_model, pretrained=cfg.stp_pretrained)
     except STPHubError as e:
-        raise type(e)(f"{e} (the STP encoder of this policy, config field stp_model={cfg.stp_model!r})") from e
+        e.add_note(f"(loading the STP encoder of this policy: config field stp_model={cfg.stp_model!r})")
+        raise
     mean = tuple(float(v) for v in enc.data_config.mean)
     std = tuple(float(v) for v in enc.data_config.std)
     for field, want, got in (("stp_image_mean", cfg.stp_image_mean, mean), ("stp_image_std", cfg.stp_image_std, std)):

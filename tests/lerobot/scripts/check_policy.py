@@ -33,6 +33,20 @@ def same_state(a: torch.nn.Module, b: torch.nn.Module) -> bool:
     return sa.keys() == sb.keys() and all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
+def count_resnets_built() -> list:
+    """Count torchvision ResNet constructions from now on (the STP policies must build none)."""
+    import torchvision.models.resnet as tv
+
+    built: list = []
+    init = tv.ResNet.__init__
+
+    def counting(self, *args, **kwargs):
+        built.append(type(self).__name__)
+        init(self, *args, **kwargs)
+    tv.ResNet.__init__ = counting
+    return built
+
+
 def rollout(policy, pre, post, ds, steps: int, seed: int = 0) -> torch.Tensor:
     """``select_action`` over consecutive dataset frames from a reset, as an env loop runs it."""
     policy.reset()
@@ -55,6 +69,7 @@ def main() -> None:
     ap.add_argument("--rollout", type=int, default=12)
     a = ap.parse_args()
     register_third_party_plugins()
+    resnets = count_resnets_built()
     pdir = Path(a.policy_dir)
     cfg = PreTrainedConfig.from_pretrained(pdir)
     cls = get_policy_class(cfg.type)
@@ -81,6 +96,7 @@ def main() -> None:
 
     out = {
         "type": cfg.type,
+        "resnets_built": len(resnets),
         "reload_state_equal": same_state(p1, p2),
         "reload_actions_equal": bool(torch.equal(act1, act2)),
         "rollout_steps": len(act1),
