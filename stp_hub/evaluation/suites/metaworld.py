@@ -17,6 +17,7 @@ the packaged model no longer has it.
 from __future__ import annotations
 
 import importlib
+import warnings
 from typing import Any, Callable, Dict, Optional, Tuple
 
 import numpy as np
@@ -126,7 +127,9 @@ def expert(task: str) -> Callable[[Any, Dict[str, Any]], np.ndarray]:
     policy = policy_cls()
 
     def act(obs: Any, info: Dict[str, Any]) -> np.ndarray:
-        return np.asarray(policy.get_action(info["state"]), dtype=np.float32)
+        with warnings.catch_warnings():  # "Constant(s) may be too high": the recorder clips the action
+            warnings.simplefilter("ignore", UserWarning)
+            return np.asarray(policy.get_action(info["state"]), dtype=np.float32)
 
     return act
 
