@@ -75,7 +75,7 @@ def _run(a: argparse.Namespace) -> int:
                                    image_size=tuple(a.size) if a.size else None,
                                    batch_size=a.batch_size, lr=a.lr)
     cfg = RunConfig(preset=preset, task=a.task, models=list(dict.fromkeys(a.model)), out=a.out,
-                    camera=a.camera or "", bc_seeds=a.bc_seeds, num_envs=a.num_envs, device=a.device,
+                    camera=a.camera or "", bc_seeds=a.bc_seeds or preset.bc_seeds, num_envs=a.num_envs, device=a.device,
                     dtype=a.dtype, demos_from=a.demos_from, fast_render=a.fast_render,
                     progress=not a.no_progress)
     results = run(cfg)

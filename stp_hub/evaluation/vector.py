@@ -1,4 +1,4 @@
-"""Vector-env pieces: the proprio-only observation and the NEXT_STEP hint for SAME_STEP envs.
+"""The proprio-only baseline's vector observation (no encoder, no pixels).
 
 The encoder side of the vector path is :class:`~stp_hub.adapters.gym.STPVectorObservation`
 (one encoder call per step for all sub-envs); build the vector env with
