@@ -40,6 +40,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from _common import load_average, write_json  # noqa: E402
+
 from stp_hub.pretrain.engine import configure_attention, resolve_arch  # noqa: E402
 from stp_hub.pretrain.model import STPPretrainModel  # noqa: E402
 from stp_hub.pretrain.optim import build_optimizer  # noqa: E402

@@ -19,12 +19,11 @@ from torch import nn
 from torchvision.models import resnet18
 from torchvision.models._utils import IntermediateLayerGetter
 
-from tests.kit.published import TINY, random_state_dict, write_encoder_pth
-from tests.kit.reference import reference_encoder_tokens
-
 from stp_hub.adapters.act import STPBackbone, swap_act_backbone
 from stp_hub.loader import load_stp
 from stp_hub.registry import IMAGENET_MEAN, IMAGENET_STD
+from tests.kit.published import TINY, random_state_dict, write_encoder_pth
+from tests.kit.reference import reference_encoder_tokens
 
 D = TINY["embed_dim"]
 

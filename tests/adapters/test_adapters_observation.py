@@ -9,11 +9,10 @@ import pytest
 import torch
 from torch import nn
 
-from tests.kit.reference import reference_cls
-
 from stp_hub import Preprocessor, build_encoder
 from stp_hub.adapters import BatchNormMLP, ObservationEncoder, fuse_history
 from stp_hub.registry import ArchConfig, DataConfig
+from tests.kit.reference import reference_cls
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

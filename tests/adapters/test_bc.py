@@ -11,7 +11,7 @@ from torch import nn
 from torch.utils.data import Dataset
 
 from stp_hub import build_encoder
-from stp_hub.adapters import BatchNormMLP, DemoFeatureDataset, FeatureCache, ObservationEncoder, train_bc
+from stp_hub.adapters import BatchNormMLP, FeatureCache, ObservationEncoder, train_bc
 from stp_hub.registry import ArchConfig, DataConfig
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -34,7 +34,7 @@ def reference_forward(m: BatchNormMLP, x: torch.Tensor, act=torch.relu, train=Fa
 def test_architecture_follows_cortexbench():
     m = BatchNormMLP(20, 3, seed=0)
     assert isinstance(m.input_batchnorm, nn.BatchNorm1d) and m.input_batchnorm.num_features == 20
-    assert [(l.in_features, l.out_features) for l in m.fc_layers] == [(20, 256), (256, 256), (256, 256), (256, 3)]
+    assert [(lin.in_features, lin.out_features) for lin in m.fc_layers] == [(20, 256), (256, 256), (256, 256), (256, 3)]
     assert m.dropout.p == 0.0
     # same seed, torch's default Linear init, last layer scaled by 1e-2 ("make weights small")
     torch.manual_seed(0)

@@ -5,14 +5,11 @@ from __future__ import annotations
 import copy
 import json
 import shutil
-from pathlib import Path
 
 import pytest
 import torch
 from huggingface_hub import HfApi, ModelCard, ModelHubMixin
 from safetensors.torch import load_file, save_file
-
-from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
 from stp_hub import registry
 from stp_hub.encoder import STPEncoder
@@ -20,6 +17,7 @@ from stp_hub.errors import CheckpointError
 from stp_hub.finetune import layer_id, param_groups, set_drop_path
 from stp_hub.loader import load_stp
 from stp_hub.registry import ArchConfig, ModelVariant
+from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
 TINY_ARCH = ArchConfig(embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"])
 
@@ -77,7 +75,7 @@ def test_param_groups_layer_decay_and_no_decay(enc_file):
     groups = param_groups(enc, lr=1e-3, layer_decay=0.75, weight_decay=0.05)
     seen = {}
     for g in groups:
-        for name, p in zip(g["names"], g["params"]):
+        for name, _p in zip(g["names"], g["params"]):
             assert name not in seen
             seen[name] = (g["lr"], g["lr_scale"], g["weight_decay"], g["layer_id"])
     assert set(seen) == {n for n, _ in enc.named_parameters()}  # every trainable parameter, once

@@ -7,12 +7,11 @@ import pytest
 import torch
 from PIL import Image
 
-from tests.kit.published import TINY, random_state_dict, write_encoder_pth
-from tests.kit.reference import reference_cls
-
 from stp_hub.adapters.vc1 import VC1Transform, load_model
 from stp_hub.encoder import STPEncoder
 from stp_hub.registry import IMAGENET_MEAN, IMAGENET_STD
+from tests.kit.published import TINY, random_state_dict, write_encoder_pth
+from tests.kit.reference import reference_cls
 
 VC1_METADATA_KEYS = {"algo", "model", "data", "comment"}  # vc_models/conf/model/vc1_vitb.yaml
 

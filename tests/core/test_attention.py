@@ -11,12 +11,11 @@ import pytest
 import torch
 from PIL import Image
 
-from tests.kit.published import TINY, random_state_dict, sincos_table, write_encoder_pth
-from tests.kit.reference import gelu, layer_norm, linear, reference_patch_embed, self_attention
-
 from stp_hub.attention import YELLOW, attention_picture, cls_attention, last_block_attention, overlay
 from stp_hub.cli import main
 from stp_hub.loader import load_stp
+from tests.kit.published import TINY, random_state_dict, sincos_table, write_encoder_pth
+from tests.kit.reference import gelu, layer_norm, linear, reference_patch_embed, self_attention
 
 REPO = Path(__file__).resolve().parents[2]
 IMAGE = REPO / "examples" / "images" / "astronaut.jpg"

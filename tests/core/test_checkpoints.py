@@ -15,17 +15,40 @@ import numpy as np
 import pytest
 import torch
 
-from tests.kit.published import TINY, random_state_dict, sincos_table, write_bare_state_dict, write_encoder_pth, \
-    write_full_pth, write_safetensors, write_training_checkpoint
-
 import stp_hub
-from stp_hub import (CheckpointError, NoPretrainedWeightsError, STPHubError, UnknownModelError, convert, load_stp,
-                     save_pretrained)
+from stp_hub import (
+    CheckpointError,
+    NoPretrainedWeightsError,
+    STPHubError,
+    UnknownModelError,
+    convert,
+    load_stp,
+    save_pretrained,
+)
 from stp_hub.checkpoints import read_checkpoint
 from stp_hub.encoder import build_encoder
 from stp_hub.layout import count_parameters, encoder_layout
-from stp_hub.registry import (ENCODER_FILE, FULL_FILE, IMAGENET_MEAN, IMAGENET_STD, PUBLISHED_REPO_ID, ArchConfig,
-                              DataConfig, get_variant, resolve_source)
+from stp_hub.registry import (
+    ENCODER_FILE,
+    FULL_FILE,
+    IMAGENET_MEAN,
+    IMAGENET_STD,
+    PUBLISHED_REPO_ID,
+    ArchConfig,
+    DataConfig,
+    get_variant,
+    resolve_source,
+)
+from tests.kit.published import (
+    TINY,
+    random_state_dict,
+    sincos_table,
+    write_bare_state_dict,
+    write_encoder_pth,
+    write_full_pth,
+    write_safetensors,
+    write_training_checkpoint,
+)
 
 TINY_ARCH = ArchConfig(embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"])
 TINY_KW = dict(embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"])
@@ -463,10 +486,9 @@ def test_convert_refuses_a_non_empty_folder(tiny_bare, tmp_path):
 
 def test_unknown_head_count_is_an_error_not_a_guess(tmp_path):
     """Heads can't be read off shapes: a bare state dict of an unregistered width needs arch=."""
-    from tests.kit.published import random_state_dict, write_bare_state_dict
-
     import stp_hub
     from stp_hub.registry import ArchConfig
+    from tests.kit.published import random_state_dict, write_bare_state_dict
 
     sd = random_state_dict("encoder", seed=3, embed_dim=96, depth=2, num_heads=3)
     path = write_bare_state_dict(tmp_path / "w96.pth", sd)

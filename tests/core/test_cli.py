@@ -19,11 +19,10 @@ import pytest
 import torch
 from PIL import Image
 
-from tests.kit.published import TINY, random_state_dict, write_encoder_pth
-
 from stp_hub import load_stp
 from stp_hub.registry import get_variant
 from stp_hub.transforms import load_image
+from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
 CONSOLE_SCRIPT = Path(sys.executable).parent / ("stp-hub.exe" if os.name == "nt" else "stp-hub")
 

@@ -13,12 +13,11 @@ import pytest
 import torch
 from torch import nn
 
-from tests.kit.published import TINY, random_state_dict, sincos_table, write_encoder_pth
-from tests.kit.reference import reference_encoder_tokens
-
 from stp_hub import load_stp
 from stp_hub.encoder import STPEncoder, build_encoder, resolve_dtype
 from stp_hub.registry import ArchConfig
+from tests.kit.published import TINY, random_state_dict, sincos_table, write_encoder_pth
+from tests.kit.reference import reference_encoder_tokens
 
 TINY_ARCH = ArchConfig(embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"])
 D = TINY_ARCH.embed_dim
@@ -204,7 +203,6 @@ def test_cls_is_token_zero_and_matches_the_explicit_reference(size, enc, tiny_sd
 
 def test_reference_check_is_sensitive_to_the_table(enc, tiny_sd):
     """Control for the test above: a resampled (not regenerated) table is caught at 1e-4."""
-    x = _images(1, 240, 320)
     table14 = torch.from_numpy(sincos_table(14, 14, D))[1:].reshape(1, 14, 14, D).permute(0, 3, 1, 2)
     resampled = nn.functional.interpolate(table14, size=(15, 20), mode="bicubic", align_corners=False)
     exact = enc._pos_table(15, 20, torch.float32, torch.device("cpu"))[0, 1:]

@@ -20,14 +20,14 @@ import warnings
 import pytest
 import torch
 
-from tests.kit.published import random_state_dict
-from tests.kit.reference import reference_cls
 from stp_hub import load_stp
 from stp_hub.encoder import STPEncoder, build_encoder, thread_limit
 from stp_hub.inference.fused import mkldnn_fused as _mkldnn_fused
 from stp_hub.layout import split_encoder
 from stp_hub.registry import ArchConfig, DataConfig
 from stp_hub.transforms import Preprocessor
+from tests.kit.published import random_state_dict
+from tests.kit.reference import reference_cls
 
 TINY = ArchConfig(embed_dim=64, depth=2, num_heads=4)
 FOLD_TOL = 1e-5

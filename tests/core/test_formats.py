@@ -6,14 +6,13 @@ shares nothing with timm or stp_hub. Tolerance: 1e-4 max abs on fp32 [CLS] featu
 
 from __future__ import annotations
 
-import torch
 import pytest
-
-from tests.kit.published import sincos_table
-from tests.kit.reference import reference_cls
+import torch
 
 import stp_hub
 from stp_hub.transforms import Preprocessor
+from tests.kit.published import sincos_table
+from tests.kit.reference import reference_cls
 
 CONTAINERS = ["training", "full", "encoder", "bare_full", "bare_encoder", "safetensors_full", "safetensors_encoder"]
 SHARED = ("encoder", "full")  # the hub tests serve these two; every other container is this module's alone

@@ -7,13 +7,12 @@ from pathlib import Path
 import pytest
 import torch
 
-from tests.kit.published import TINY, random_state_dict, write_encoder_pth
-from tests.kit.reference import reference_cls
-
 from stp_hub.encoder import STPEncoder
 from stp_hub.errors import NoPretrainedWeightsError
 from stp_hub.loader import load_stp
 from stp_hub.registry import get_variant
+from tests.kit.published import TINY, random_state_dict, write_encoder_pth
+from tests.kit.reference import reference_cls
 
 REPO = str(Path(__file__).resolve().parents[2])
 

@@ -15,13 +15,13 @@ onnx = pytest.importorskip("onnx")
 ort = pytest.importorskip("onnxruntime")
 pytest.importorskip("onnxscript")  # the torch.export-based exporter needs it
 
-from tests.kit.published import random_state_dict, write_encoder_pth  # noqa: E402
 from stp_hub.cli import main as cli_main  # noqa: E402
 from stp_hub.encoder import build_encoder  # noqa: E402
 from stp_hub.export import ONNXExportError, export_onnx  # noqa: E402
 from stp_hub.layout import split_encoder  # noqa: E402
 from stp_hub.registry import ArchConfig  # noqa: E402
 from stp_hub.transforms import Preprocessor  # noqa: E402
+from tests.kit.published import random_state_dict, write_encoder_pth  # noqa: E402
 
 TOL = 1e-4
 TINY = ArchConfig(embed_dim=64, depth=2, num_heads=4)
@@ -56,7 +56,8 @@ def test_fixed_batch(tiny, tmp_path):
     assert res.max_abs_diff is not None and res.max_abs_diff <= TOL
     sess = ort.InferenceSession(str(res.path), providers=["CPUExecutionProvider"])
     assert sess.get_inputs()[0].shape == [2, 3, 224, 224]
-    with pytest.raises(Exception):  # a fixed graph rejects another batch size
+    # a fixed graph rejects another batch size (onnxruntime raises its private pybind11 error classes)
+    with pytest.raises(Exception):  # noqa: B017
         run_onnx(res.path, images(3))
     assert sorted(p.name for p in tmp_path.iterdir()) == ["enc.onnx"]  # no temp or external-data files
 

@@ -17,11 +17,11 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from tests.kit.reference import reference_cls
 from stp_hub.encoder import build_encoder
 from stp_hub.layout import split_encoder
 from stp_hub.registry import get_variant
 from stp_hub.transforms import Preprocessor
+from tests.kit.reference import reference_cls
 
 COSINE_MIN = 0.999
 REL_NORM_MAX = {"bf16": 3e-2, "fp16": 5e-3}

@@ -14,7 +14,6 @@ import json
 import math
 import os
 import re
-import sys
 import urllib.error
 import urllib.request
 from functools import partial
@@ -604,7 +603,7 @@ print(json.dumps(out))
         assert hub.requests == []  # nothing was asked of the server while offline
 
 
-def test_hubserver_fixture_and_dropped_connection(fake_hub):
+def test_hubserver_fixture_and_dropped_connection(fake_hub):  # noqa: F811 -- the fixture imported above
     import http.client
 
     data = os.urandom(300_000)

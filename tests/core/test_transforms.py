@@ -27,11 +27,10 @@ import pytest
 import torch
 from PIL import Image
 
-from tests.kit.published import TINY, random_state_dict
-
 from stp_hub.encoder import build_encoder
 from stp_hub.registry import ArchConfig, DataConfig
 from stp_hub.transforms import Preprocessor, preprocess
+from tests.kit.published import TINY, random_state_dict
 
 MEAN = np.array([0.485, 0.456, 0.406])
 STD = np.array([0.229, 0.224, 0.225])

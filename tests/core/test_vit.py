@@ -14,12 +14,12 @@ from functools import partial
 from pathlib import Path
 
 import pytest
-import torch
-from torch import nn
-
 import timm
 import timm.layers
 import timm.models.vision_transformer as tvit
+import torch
+from torch import nn
+
 from stp_hub import vit
 
 REPO_ROOT = Path(__file__).resolve().parents[2]
@@ -81,8 +81,11 @@ def test_forward_intermediates_match_timm(kwargs):
     x = torch.randn(2, 3, 64, 96)  # non-square: the NCHW maps are 4x6
     with torch.no_grad():
         got, want = ours.forward_intermediates(x, **kwargs), ref.forward_intermediates(x, **kwargs)
-    flat = lambda o: ([t for k in sorted(o) for t in (o[k] if isinstance(o[k], list) else [o[k]])]
-                      if isinstance(o, dict) else list(torch.utils._pytree.tree_leaves(o)))
+
+    def flat(o):
+        return ([t for k in sorted(o) for t in (o[k] if isinstance(o[k], list) else [o[k]])]
+                if isinstance(o, dict) else list(torch.utils._pytree.tree_leaves(o)))
+
     if isinstance(want, dict):
         assert sorted(got) == sorted(want)
     g, w = flat(got), flat(want)

@@ -104,8 +104,8 @@ def _attend(q: Tensor, k: Tensor, v: Tensor) -> Tensor:
 
 def _merge_heads(o: Tensor) -> Tensor:
     """(N,H,L,hd) -> (N,L,H*hd)."""
-    n, h, l, hd = o.shape
-    return o.transpose(1, 2).reshape(n, l, h * hd)
+    n, h, length, hd = o.shape
+    return o.transpose(1, 2).reshape(n, length, h * hd)
 
 
 def self_attention(x: Tensor, sd: SD, prefix: str, num_heads: int) -> Tensor:
@@ -113,10 +113,10 @@ def self_attention(x: Tensor, sd: SD, prefix: str, num_heads: int) -> Tensor:
 
     ``prefix`` is e.g. ``'blocks.0.attn.'`` (needs ``qkv.*`` and ``proj.*``).
     """
-    n, l, d = x.shape
+    n, length, d = x.shape
     hd = d // num_heads
     qkv = linear(x, sd[prefix + "qkv.weight"], sd[prefix + "qkv.bias"])
-    qkv = qkv.reshape(n, l, 3, num_heads, hd).permute(2, 0, 3, 1, 4)  # (3, N, H, L, hd)
+    qkv = qkv.reshape(n, length, 3, num_heads, hd).permute(2, 0, 3, 1, 4)  # (3, N, H, L, hd)
     q, k, v = qkv[0], qkv[1], qkv[2]
     o = _merge_heads(_attend(q, k, v))
     return linear(o, sd[prefix + "proj.weight"], sd[prefix + "proj.bias"])
@@ -273,15 +273,15 @@ def random_masking(x: Tensor, ratio: float, noise: Tensor):
     patches are kept (in that sorted order).  Returns ``(x_kept (N, keep, D),
     mask (N, L) with 1 = removed, ids_restore (N, L), ids_keep (N, keep))``.
     """
-    n, l, d = x.shape
-    if noise.shape != (n, l):
-        raise ValueError(f"noise must have shape {(n, l)}, got {tuple(noise.shape)}")
-    keep = int(l * (1 - ratio))
+    n, length, d = x.shape
+    if noise.shape != (n, length):
+        raise ValueError(f"noise must have shape {(n, length)}, got {tuple(noise.shape)}")
+    keep = int(length * (1 - ratio))
     ids_shuffle = torch.argsort(noise, dim=1)
     ids_restore = torch.argsort(ids_shuffle, dim=1)
     ids_keep = ids_shuffle[:, :keep]
     x_kept = torch.gather(x, 1, ids_keep.unsqueeze(-1).expand(n, keep, d))
-    mask = torch.ones(n, l, dtype=x.dtype, device=x.device)
+    mask = torch.ones(n, length, dtype=x.dtype, device=x.device)
     mask[:, :keep] = 0
     mask = torch.gather(mask, 1, ids_restore)
     return x_kept, mask, ids_restore, ids_keep
@@ -331,10 +331,10 @@ def _unshuffle_with_mask_tokens(y: Tensor, sd: SD, ids_restore: Tensor) -> Tenso
     """MAE: append mask tokens after the kept tokens, unshuffle with ``ids_restore``,
     put [CLS] back in front.  ``y``: (N, 1+keep, Dd) -> (N, 1+L, Dd)."""
     n, _, dd = y.shape
-    l = ids_restore.shape[1]
-    mask_tokens = sd["mask_token"].reshape(1, 1, dd).expand(n, l + 1 - y.shape[1], dd)
+    length = ids_restore.shape[1]
+    mask_tokens = sd["mask_token"].reshape(1, 1, dd).expand(n, length + 1 - y.shape[1], dd)
     y_ = torch.cat([y[:, 1:, :], mask_tokens], dim=1)
-    y_ = torch.gather(y_, 1, ids_restore.unsqueeze(-1).expand(n, l, dd))
+    y_ = torch.gather(y_, 1, ids_restore.unsqueeze(-1).expand(n, length, dd))
     return torch.cat([y[:, :1, :], y_], dim=1)
 
 

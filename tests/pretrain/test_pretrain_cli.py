@@ -21,9 +21,9 @@ from stp_hub.pretrain.checkpointing import load_checkpoint
 from stp_hub.pretrain.cli import main
 from stp_hub.pretrain.engine import resolve_arch
 from stp_hub.pretrain.model import STPPretrainModel, load_pretrain_model
-from tests.kit.util import write_demo_episodes
 from stp_hub.pretrain.synthetic import make_moving_shapes_episode
 from stp_hub.pretrain.visualize import grid_boxes, label_height, prediction_panels, render_prediction_grid
+from tests.kit.util import write_demo_episodes
 
 SIZE = 64
 TRAIN_ARGS = ["--arch", "tiny", "--input-size", str(SIZE), "--batch-size", "2", "--interval", "4",
@@ -171,8 +171,8 @@ def test_render_grid_perfect_prediction_reconstructs_ground_truth(norm_pix):
     arch, dec = resolve_arch("tiny", None, SIZE)
     model = PerfectModel(arch, dec, norm_pix_loss=norm_pix)
     ep = make_moving_shapes_episode(10, SIZE, SIZE, seed=4)
-    from stp_hub.transforms import preprocess
     from stp_hub.registry import DataConfig
+    from stp_hub.transforms import preprocess
 
     x = preprocess([ep[1], ep[5]], DataConfig(input_size=(SIZE, SIZE)))
     cur, fut = x[0], x[1]

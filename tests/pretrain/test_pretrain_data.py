@@ -12,12 +12,21 @@ import torch
 
 av = pytest.importorskip("av")
 
-from stp_hub.pretrain.data import (DatasetUnreadableError, DemoEpisodeDataset, EgoClipDataset,  # noqa: E402
-                                   FrameFolderDataset, FrameSampling, PairedTransform,
-                                   VideoFolderDataset, build_dataset, check_clip_lengths,
-                                   natural_key, sample_crop_box, sample_pair)
-from stp_hub.pretrain.synthetic import (make_moving_shapes_episode, make_moving_shapes_video,  # noqa: E402
-                                        shape_tracks)
+from stp_hub.pretrain.data import (  # noqa: E402
+    DatasetUnreadableError,
+    DemoEpisodeDataset,
+    EgoClipDataset,
+    FrameFolderDataset,
+    FrameSampling,
+    PairedTransform,
+    VideoFolderDataset,
+    build_dataset,
+    check_clip_lengths,
+    natural_key,
+    sample_crop_box,
+    sample_pair,
+)
+from stp_hub.pretrain.synthetic import make_moving_shapes_episode, make_moving_shapes_video, shape_tracks  # noqa: E402
 from stp_hub.pretrain.video import ClipReadError, VideoReaderPool  # noqa: E402
 from stp_hub.registry import IMAGENET_MEAN, IMAGENET_STD  # noqa: E402
 
@@ -167,7 +176,7 @@ def test_torch_generator_and_frozen_rules():
     assert [sample_pair(90, rng=g1) for _ in range(5)] == [sample_pair(90, rng=g2) for _ in range(5)]
     rules = FrameSampling()
     assert (rules.interval, rules.long_clip_min, rules.start_margin, rules.end_margin, rules.alpha) == (16, 60, 20, 30, 0.3)
-    with pytest.raises(Exception):
+    with pytest.raises(Exception):  # noqa: B017 -- frozen: any refusal to assign passes, as before
         rules.interval = 4  # frozen
     with pytest.raises(ValueError, match="interval"):
         FrameSampling(interval=0)

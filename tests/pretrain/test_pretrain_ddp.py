@@ -18,7 +18,7 @@ import pytest
 import torch
 
 from stp_hub.pretrain.checkpointing import load_checkpoint
-from stp_hub.pretrain.engine import Trainer, TrainConfig, train
+from stp_hub.pretrain.engine import TrainConfig, Trainer, train
 from tests.kit.util import write_demo_episodes
 
 SIZE = 64

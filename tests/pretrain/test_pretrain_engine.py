@@ -14,11 +14,19 @@ import numpy as np
 import pytest
 import torch
 
-from stp_hub.pretrain.engine import (ConfigError, PairSampler, Trainer, TrainConfig, config_for_resume, mask_noise,
-                                     resolve_arch, train)
+from stp_hub.pretrain.engine import (
+    ConfigError,
+    PairSampler,
+    TrainConfig,
+    Trainer,
+    config_for_resume,
+    mask_noise,
+    resolve_arch,
+    train,
+)
 from stp_hub.pretrain.optim import absolute_lr, cosine_lr, param_groups
-from tests.kit.util import write_demo_episodes
 from stp_hub.registry import ArchConfig, DecoderConfig
+from tests.kit.util import write_demo_episodes
 
 SIZE = 64
 
@@ -137,7 +145,7 @@ def test_weight_decay_acts_on_matrices_only():
     arch, dec = resolve_arch("tiny", None, SIZE)
     model = STPPretrainModel(arch, dec)
     with torch.no_grad():  # make biases and norms non-trivial so decay would show on them
-        for n, p in model.named_parameters():
+        for _n, p in model.named_parameters():
             if p.ndim == 1:
                 p.add_(0.5)
     opt = build_optimizer(model, lr=0.1, weight_decay=0.05)
@@ -197,7 +205,7 @@ def test_mask_noise_depends_only_on_seed_epoch_and_position():
 
 
 def test_pair_sampler_yields_epoch_and_skips_consumed_samples(demos):
-    from stp_hub.pretrain.data import build_dataset, FrameSampling
+    from stp_hub.pretrain.data import FrameSampling, build_dataset
 
     ds = build_dataset(str(demos), size=SIZE, sampling=FrameSampling.fixed(4))
     s0 = PairSampler(ds, 2, 0, seed=5)

@@ -23,7 +23,7 @@ import pytest
 import torch
 
 from stp_hub.pretrain.data import FrameSampling, build_dataset
-from stp_hub.pretrain.engine import Trainer, TrainConfig, mask_noise
+from stp_hub.pretrain.engine import TrainConfig, Trainer, mask_noise
 from stp_hub.pretrain.masking import masked_mse, pixel_target
 from stp_hub.pretrain.synthetic import make_moving_shapes_episode
 

@@ -19,20 +19,29 @@ import torch
 from torch.nn.attention import SDPBackend, sdpa_kernel
 from torch.utils.flop_counter import FlopCounterMode
 
-from tests.kit.published import (TINY, VITB, encoder_keys, load_spec, random_state_dict, sincos_table,
-                        write_bare_state_dict, write_encoder_pth, write_full_pth, write_safetensors,
-                        write_training_checkpoint)
+from stp_hub.errors import CheckpointError, NoPretrainedWeightsError, UnknownModelError
+from stp_hub.layout import full_layout
+from stp_hub.pretrain.masking import masked_mse, patchify, pixel_target, random_masking, unpatchify
+from stp_hub.pretrain.model import STPOutput, STPPretrainModel, joint_self_layout, load_pretrain_model
+from stp_hub.registry import ArchConfig, DecoderConfig
+from tests.kit.published import (
+    TINY,
+    VITB,
+    encoder_keys,
+    load_spec,
+    random_state_dict,
+    sincos_table,
+    write_bare_state_dict,
+    write_encoder_pth,
+    write_full_pth,
+    write_safetensors,
+    write_training_checkpoint,
+)
 from tests.kit.reference import masked_mse as ref_masked_mse
 from tests.kit.reference import patchify as ref_patchify
 from tests.kit.reference import random_masking as ref_random_masking
 from tests.kit.reference import reference_pretrain_forward
 from tests.kit.reference import unpatchify as ref_unpatchify
-
-from stp_hub.errors import CheckpointError, NoPretrainedWeightsError, UnknownModelError
-from stp_hub.layout import full_layout
-from stp_hub.pretrain.masking import masked_mse, patchify, pixel_target, random_masking, unpatchify
-from stp_hub.pretrain.model import (STPOutput, STPPretrainModel, joint_self_layout, load_pretrain_model)
-from stp_hub.registry import ArchConfig, DecoderConfig
 
 TESTS_DIR = Path(__file__).resolve().parent
 TINY_ARCH = ArchConfig(embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"])
