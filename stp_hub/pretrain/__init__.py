@@ -6,7 +6,6 @@ Needs the ``pretrain`` extra (PyAV for videos). Names are imported on first use,
 
 from __future__ import annotations
 
-
 from .._lazy import lazy_attributes
 
 _LAZY = {
@@ -25,7 +24,7 @@ _LAZY = {
     "make_moving_shapes_episode": "stp_hub.pretrain.synthetic",
     "STPPretrainModel": "stp_hub.pretrain.model",
     "STPOutput": "stp_hub.pretrain.model",
-    "load_pretrain_model": "stp_hub.pretrain.model",
+    "load_pretrain_model": "stp_hub.pretrain.loading",
     "joint_self_layout": "stp_hub.pretrain.model",
     "random_masking": "stp_hub.pretrain.masking",
     "patchify": "stp_hub.pretrain.masking",

@@ -5,7 +5,7 @@
   so ``stp_hub.load_stp(out_dir)`` gives the trained encoder, bit for bit;
 * :func:`write_published_pth` writes the published ``stp_vitb.pth`` container
   (``{'model': 434 tensors, 'epoch', 'args', 'note'}``), which
-  :func:`stp_hub.checkpoints.read_checkpoint` and :func:`~stp_hub.pretrain.model.load_pretrain_model`
+  :func:`stp_hub.checkpoints.read_checkpoint` and :func:`~stp_hub.pretrain.loading.load_pretrain_model`
   read (the latter then continues pre-training from it, decoders included).
 
 :func:`load_model_from_checkpoint` is the one way the CLI's ``export`` and ``visualize`` get a
@@ -53,7 +53,8 @@ def load_model_from_checkpoint(source: PathLike, *, arch: Optional[ArchConfig] =
     Returns ``(model, info)`` with ``info`` keys ``source``, ``step``, ``epoch``, ``input_size``,
     ``args``.
     """
-    from .model import STPPretrainModel, load_pretrain_model
+    from .loading import load_pretrain_model
+    from .model import STPPretrainModel
 
     spec = os.fspath(source)
     if is_registered(spec) and not os.path.exists(spec):

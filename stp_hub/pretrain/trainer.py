@@ -206,7 +206,8 @@ class Trainer:
                 "temporal_decoder": cfg.temporal_decoder}
 
     def _build_model(self) -> "torch.nn.Module":
-        from .model import STPPretrainModel, load_pretrain_model
+        from .loading import load_pretrain_model
+        from .model import STPPretrainModel
 
         cfg = self.cfg
         opts = self._model_options()
