@@ -80,3 +80,20 @@ def test_an_unknown_camera_names_the_ones_there():
 
     with pytest.raises(EvaluationError, match="top_cap2"):
         make("no-such-camera")
+
+
+@pytest.mark.parametrize("task", ["assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3",
+                                  "hammer-v3"])
+def test_each_paper_task_builds_with_top_cap2_and_an_expert(task):
+    from stp_hub.evaluation.suites import metaworld
+
+    env = metaworld.make_env(task, size=(32, 32), horizon=2, fast_render=True)
+    try:
+        obs, info = env.reset(seed=100)
+        assert obs["image"].shape == (32, 32, 3) and obs["image"].std() > 1
+        action = metaworld.expert(task)(obs, info)
+        assert action.shape == (4,) and np.isfinite(action).all()
+        other, _ = env.reset(seed=101)
+        assert not np.array_equal(info["state"], _["state"])  # another seed, another layout
+    finally:
+        env.close()
