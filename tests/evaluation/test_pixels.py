@@ -93,7 +93,7 @@ def test_each_paper_task_builds_with_top_cap2_and_an_expert(task):
         assert obs["image"].shape == (32, 32, 3) and obs["image"].std() > 1
         action = metaworld.expert(task)(obs, info)
         assert action.shape == (4,) and np.isfinite(action).all()
-        other, _ = env.reset(seed=101)
-        assert not np.array_equal(info["state"], _["state"])  # another seed, another layout
+        _, other = env.reset(seed=101)
+        assert not np.array_equal(info["state"], other["state"])  # another seed, another layout
     finally:
         env.close()
