@@ -79,7 +79,8 @@ _MW_NOTES = (
     "The object layout of trajectory i is drawn from the env's generator seeded with base + i (CortexBench seeded "
     "numpy's global generator with it); the layouts differ from the paper's, the protocol does not.",
     "Success: info['success'] at the last of the 500 steps (CortexBench's env_infos['success'][-1]).",
-    "Evaluation every 5 epochs and at the last (CortexBench's eval_frequency: 5).",
+    "Evaluations after epochs 5, 10, ..., 100 (20 of them); CortexBench's loop (eval_frequency 5, 0-based "
+    "epoch % 5 == 0 and > 0, plus the last) evaluates after epochs 6, 11, ..., 96 and 100: also 20.",
 )
 
 PRESETS: Dict[str, Preset] = {
