@@ -23,6 +23,8 @@ from typing import (
 
 import torch
 
+from .errors import InvalidInputError
+
 DTypeLike = Union[str, torch.dtype, None]
 
 _DTYPE_ALIASES: Dict[str, torch.dtype] = {
@@ -36,12 +38,12 @@ def resolve_dtype(dtype: DTypeLike) -> Optional[torch.dtype]:
     """Accept ``torch.bfloat16`` or the strings ``"bf16"``, ``"fp16"``, ``"fp32"``."""
     if dtype is None or isinstance(dtype, torch.dtype):
         if dtype is not None and dtype not in _DTYPE_ALIASES.values():
-            raise ValueError(f"dtype must be float32, bfloat16 or float16, got {dtype}")
+            raise InvalidInputError(f"dtype must be float32, bfloat16 or float16, got {dtype}")
         return dtype
     try:
         return _DTYPE_ALIASES[str(dtype).lower().replace("torch.", "")]
     except KeyError:
-        raise ValueError(f"unknown dtype {dtype!r}: use 'fp32', 'bf16' or 'fp16' (or a torch dtype)") from None
+        raise InvalidInputError(f"unknown dtype {dtype!r}: use 'fp32', 'bf16' or 'fp16' (or a torch dtype)") from None
 
 
 def tracing() -> bool:
@@ -75,7 +77,7 @@ def thread_limit(num_threads: Optional[int]) -> Iterator[None]:
         yield
         return
     if int(num_threads) < 1:
-        raise ValueError(f"num_threads must be >= 1 (or None to keep torch's setting), got {num_threads}")
+        raise InvalidInputError(f"num_threads must be >= 1 (or None to keep torch's setting), got {num_threads}")
     before = torch.get_num_threads()
     torch.set_num_threads(int(num_threads))
     try:

@@ -69,3 +69,11 @@ class OutputBusyError(STPHubError, FileExistsError):
 
 class DeviceUnavailableError(STPHubError, RuntimeError):
     """A device that this machine does not have (``cuda`` without CUDA, ``cuda:3`` of two GPUs)."""
+
+
+class OutputExistsError(STPHubError, FileExistsError):
+    """An output that already exists and may not be overwritten (pass ``overwrite=True`` / ``--force``)."""
+
+
+class MissingFileError(STPHubError, FileNotFoundError):
+    """A file or folder stp_hub was asked to read that does not exist."""

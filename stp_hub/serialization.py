@@ -17,6 +17,7 @@ from typing import Any, Dict, Mapping, Optional, Protocol, Union
 import torch
 
 from ._atomic import atomic_path, atomic_write_bytes
+from .errors import InvalidInputError, OutputExistsError
 from .registry import ArchConfig, DataConfig, is_registered, variant_for_arch
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -82,7 +83,7 @@ def write_stp_hub_dir(sd: Mapping[str, torch.Tensor], out_dir: PathLike, config:
     """Write ``config.json`` + ``model.safetensors`` (+ ``README.md``), each atomically."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
-        raise FileExistsError(f"{out} exists and is not a directory")
+        raise OutputExistsError(f"{out} exists and is not a directory")
     out.mkdir(parents=True, exist_ok=True)
     save_safetensors_atomic(sd, out / WEIGHTS_NAME, metadata)
     atomic_write_bytes(out / CONFIG_NAME, (json.dumps(config, indent=2) + "\n").encode())
@@ -98,7 +99,7 @@ def write_encoder(enc: EncoderLike, save_directory: PathLike, *, card: Union[boo
     (the format is the published encoder layout), so an encoder with one is refused.
     """
     if enc.num_classes:
-        raise ValueError(f"this encoder has a {enc.num_classes}-class head, which stp_hub's format cannot hold; "
+        raise InvalidInputError(f"this encoder has a {enc.num_classes}-class head, which stp_hub's format cannot hold; "
                          "save the head separately (e.g. torch.save(enc.head.state_dict(), 'head.pt')) and call "
                          "enc.reset_classifier(0) before save_pretrained")
     variant = variant_for_arch(enc.arch)

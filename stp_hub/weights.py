@@ -17,7 +17,7 @@ import torch
 
 from . import hub
 from .checkpoints import Checkpoint, encoder_state_dict, read_checkpoint
-from .errors import CheckpointError
+from .errors import CheckpointError, InvalidInputError
 from .registry import ArchConfig, DataConfig, ModelVariant, get_variant, resolve_source, variant_for_arch
 from .serialization import WEIGHTS_NAME, safetensors_metadata, save_safetensors_atomic
 from .sources import FileSource, FolderSource, HubRepoSource, RegistrySource, Source, parse_source
@@ -44,7 +44,7 @@ def untrained_variant(spec: Union[PathLike, Source]) -> ModelVariant:
     """The variant to build with random weights (``pretrained=False``): registry names only."""
     src = parse_source(spec)
     if not isinstance(src, RegistrySource):
-        raise ValueError("pretrained=False only applies to model names; a path or hub repo always loads its weights")
+        raise InvalidInputError("pretrained=False only applies to model names; a path or hub repo always loads its weights")
     return get_variant(src.name)
 
 

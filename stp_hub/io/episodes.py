@@ -46,7 +46,7 @@ from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Union
 import numpy as np
 
 from .._atomic import atomic_path
-from ..errors import STPHubError
+from ..errors import InvalidInputError, OutputExistsError, STPHubError
 from .images import image_files, read_image
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -203,10 +203,10 @@ def _assemble(where: str, views: Sequence[np.ndarray], image_keys: Sequence[str]
 
 def _image_keys(image_keys: Sequence[str]) -> Tuple[str, ...]:
     if isinstance(image_keys, str) or not image_keys:
-        raise ValueError(f"image_keys must be a non-empty sequence of names, got {image_keys!r}")
+        raise InvalidInputError(f"image_keys must be a non-empty sequence of names, got {image_keys!r}")
     bad = [k for k in image_keys if k in OPTIONAL_KEYS]
     if bad:
-        raise ValueError(f"image_keys may not name the non-image key {bad[0]!r}")
+        raise InvalidInputError(f"image_keys may not name the non-image key {bad[0]!r}")
     return tuple(image_keys)
 
 
@@ -287,7 +287,7 @@ def write_episode(path: PathLike, episode: Episode, *, compress: bool = False, o
     if path.suffix.lower() != ".npz":
         raise EpisodeError(f"{path}: episodes are written as .npz files; name it {path.stem}.npz")
     if path.exists() and not overwrite:
-        raise FileExistsError(f"{path} already exists; pass overwrite=True to replace it")
+        raise OutputExistsError(f"{path} already exists; pass overwrite=True to replace it")
     keys = _image_keys(episode.image_keys)
     if len(keys) != len(episode.images):
         raise EpisodeError(f"{path}: {len(episode.images)} image view(s) but image_keys={list(keys)}")
