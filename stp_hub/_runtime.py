@@ -23,7 +23,7 @@ from typing import (
 
 import torch
 
-from .errors import InvalidInputError
+from .errors import DeviceUnavailableError, InvalidInputError
 
 DTypeLike = Union[str, torch.dtype, None]
 
@@ -142,3 +142,33 @@ class TensorMemo(Generic[T]):
 
 
 __all__ = ["DTypeLike", "resolve_dtype", "thread_limit", "tracing", "same_device", "TensorMemo"]
+
+
+def check_device(spec: Union[str, torch.device, None]) -> Optional[torch.device]:
+    """The device ``spec`` names, if this machine has it; else one clear error (never torch's traceback).
+
+    ``cuda`` without CUDA, ``cuda:3`` on a two-GPU machine and ``mps`` without MPS raise
+    :class:`~stp_hub.errors.DeviceUnavailableError`; a string that names no device raises
+    :class:`~stp_hub.errors.InvalidInputError`.
+    """
+    if spec is None:
+        return None
+    try:
+        dev = torch.device(spec)
+    except (RuntimeError, ValueError, TypeError):
+        raise InvalidInputError(f"device {spec!r} is not a device; use e.g. 'cpu', 'cuda', 'cuda:1' or 'mps'") from None
+    if dev.type == "cuda":
+        if not torch.cuda.is_available():
+            raise DeviceUnavailableError(f"device {str(spec)!r}: CUDA is not available on this machine (torch "
+                                         f"{torch.__version__}); use 'cpu', or install a CUDA build of torch")
+        n = torch.cuda.device_count()
+        if dev.index is not None and dev.index >= n:
+            raise DeviceUnavailableError(f"device {str(spec)!r}: this machine has {n} CUDA device(s) "
+                                         f"(cuda:0 to cuda:{n - 1})")
+    elif dev.type == "mps":
+        mps = getattr(torch.backends, "mps", None)
+        if not (mps is not None and mps.is_available()):
+            raise DeviceUnavailableError(f"device {str(spec)!r}: MPS is not available on this machine; use 'cpu'")
+    elif dev.type != "cpu":
+        raise DeviceUnavailableError(f"device {str(spec)!r}: stp_hub runs on cpu, cuda or mps, not {dev.type}")
+    return dev
