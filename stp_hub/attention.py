@@ -15,7 +15,7 @@ that forward is always the eager one, even after ``compile_for_inference``.
 
 from __future__ import annotations
 
-from typing import Any, Sequence, Tuple, Union
+from typing import Any, Sequence, Tuple, Union, cast
 
 import numpy as np
 import torch
@@ -120,6 +120,7 @@ def attention_picture(enc: Any, image: Any, *, alpha: float = 0.6) -> Any:
     x = pre(image, device=enc.device, dtype=enc.dtype)
     attn = cls_attention(enc, x)[0]
     if enc.data_config.resize_mode != "squash":
-        view = pre.resize(pre.as_images(image))[0].permute(1, 2, 0).numpy()
+        one = cast(torch.Tensor, pre.as_images(image))  # one image is always one (1, 3, H, W) tensor
+        view = pre.resize(one)[0].permute(1, 2, 0).numpy()
         image = Image.fromarray(view)
     return overlay(image, attn, alpha=alpha)

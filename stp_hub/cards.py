@@ -40,7 +40,7 @@ from __future__ import annotations
 import os
 import re
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Set
 
 from huggingface_hub import ModelCardData
 
@@ -101,7 +101,7 @@ def card_path(variant_name: str) -> Optional[Path]:
 
 def available_cards() -> List[str]:
     """Variant names that have a hand-written card in this installation."""
-    names = set()
+    names: Set[str] = set()
     for d in _card_dirs():
         names.update(p.stem for p in d.glob("*.md"))
     return sorted(names)

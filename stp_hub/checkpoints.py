@@ -128,7 +128,8 @@ def _read_safetensors_cast(path: Path, dtype: torch.dtype) -> Dict[str, torch.Te
             start, end = info["data_offsets"]
             raw = torch.empty(end - start, dtype=torch.uint8)
             f.seek(base + start)
-            if end > start and f.readinto(raw.numpy()) != end - start:
+            # ndarray is a buffer; numpy's stubs declare __buffer__ only on Python >= 3.12
+            if end > start and f.readinto(raw.numpy()) != end - start:  # type: ignore[arg-type]
                 raise ValueError(f"tensor {name!r} runs past the end of the file")
             t = raw.view(_ST_DTYPES[info["dtype"]]).reshape(info["shape"])
             if t.is_floating_point() and name.rsplit(".", 1)[-1] not in FIXED_FP32_TENSORS:

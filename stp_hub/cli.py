@@ -329,7 +329,7 @@ def _version() -> str:
 class OneLineParser(argparse.ArgumentParser):
     """argparse whose usage errors are one line, ``<prog>: error: ...`` (no usage block), exit 2."""
 
-    def error(self, message: str) -> "NoReturn":  # type: ignore[override]
+    def error(self, message: str) -> "NoReturn":
         prog = self.prog.split()[0]
         where = self.prog[len(prog):].strip()
         hint = f" (see {self.prog} --help)"

@@ -200,7 +200,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
     def forward_feature_map(self, x: torch.Tensor) -> torch.Tensor:
         """Patch tokens as a map ``(N, D, H/16, W/16)`` for token- and map-based policies."""
         x = self.check_input(x)
-        return self.tokens_to_feature_map(self._compiler.run(self, "tokens", x), x.shape[-2:])
+        return self.tokens_to_feature_map(self._compiler.run(self, "tokens", x), (x.shape[-2], x.shape[-1]))
 
     def tokens_to_feature_map(self, tokens: torch.Tensor, image_hw: Tuple[int, int]) -> torch.Tensor:
         """``(N, 1 + L, D)`` tokens of ``image_hw``-sized images -> the patch map ``(N, D, gh, gw)``."""
@@ -208,7 +208,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         patches = tokens[:, self.num_prefix_tokens:]
         return patches.transpose(1, 2).reshape(tokens.shape[0], self.embed_dim, gh, gw)
 
-    def forward_intermediates(self, x: torch.Tensor, *args: Any, **kwargs: Any):  # type: ignore[override]
+    def forward_intermediates(self, x: torch.Tensor, *args: Any, **kwargs: Any):
         """timm's ``forward_intermediates`` (chosen blocks, NCHW or NLC) with input checks."""
         return super().forward_intermediates(self.check_input(x), *args, **kwargs)
 
@@ -264,7 +264,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         """Whether calls go through ``torch.compile`` (False after a failed compilation)."""
         return self._compiler.enabled
 
-    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):  # type: ignore[override]
+    def load_state_dict(self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False):
         out = super().load_state_dict(state_dict, strict=strict, assign=assign)
         self._pos_tables.clear()
         self._compiler.invalidate()  # frozen constants would be stale

@@ -18,13 +18,16 @@ import os
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Optional, Tuple, Union
+from typing import TYPE_CHECKING, Any, Optional, Tuple, Union
 
 import torch
 from torch import nn
 
 from ._atomic import atomic_path
 from .errors import STPHubError
+
+if TYPE_CHECKING:  # imported at run time by _as_encoder only, so importing this module stays light
+    from .encoder import STPEncoder
 
 PathLike = Union[str, "os.PathLike[str]"]
 DEFAULT_OPSET = 18
@@ -54,7 +57,7 @@ class ONNXExport:
 class _ClsFeature(nn.Module):
     """``x -> forward_features(x)[:, 0]``: the traced graph (a classifier head is not exported)."""
 
-    def __init__(self, enc: nn.Module) -> None:
+    def __init__(self, enc: STPEncoder) -> None:
         super().__init__()
         self.enc = enc
 

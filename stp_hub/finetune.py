@@ -20,7 +20,7 @@ in stp_hub, so it is never trained at all.
 
 from __future__ import annotations
 
-from typing import Any, Dict, Iterable, List, Optional, Tuple
+from typing import Any, Dict, Iterable, List, Optional, Tuple, cast
 
 from torch import nn
 
@@ -78,7 +78,7 @@ def set_drop_path(enc: nn.Module, rate: float) -> nn.Module:
 
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"drop path rate must be in [0, 1), got {rate}")
-    blocks = list(enc.blocks)
+    blocks = list(cast(Iterable[nn.Module], enc.blocks))  # nn.Module attributes type as Tensor | Module
     rates = drop_path_rates(rate, len(blocks))
     for blk, r in zip(blocks, rates):
         for name in ("drop_path1", "drop_path2"):

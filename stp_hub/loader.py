@@ -81,7 +81,7 @@ def save_pretrained(enc: STPEncoder, save_directory: PathLike, *, card: Union[bo
     return write_encoder(enc, save_directory, card=card)
 
 
-def convert(src: PathLike, dst_dir: PathLike, *, arch: Optional[ArchConfig] = None,
+def convert(src: Union[PathLike, Source], dst_dir: PathLike, *, arch: Optional[ArchConfig] = None,
             overwrite: bool = False, **load_kwargs: Any) -> Path:
     """Turn any published file (or registry name) into stp_hub's format in ``dst_dir``."""
     dst = Path(dst_dir)

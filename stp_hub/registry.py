@@ -70,7 +70,8 @@ class DataConfig:
     @classmethod
     def from_dict(cls, d: Dict[str, Any]) -> "DataConfig":
         known = {f.name for f in dataclasses.fields(cls)}
-        return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in known})
+        kwargs: Dict[str, Any] = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items() if k in known}
+        return cls(**kwargs)
 
 
 @dataclass(frozen=True)

@@ -19,7 +19,7 @@ The pre-training decoders are built from the same :class:`Block`.
 from __future__ import annotations
 
 from functools import partial
-from typing import Any, Callable, Dict, List, Optional, Sequence, Set, Tuple, Union
+from typing import Any, Callable, Dict, Iterable, Iterator, List, Optional, Sequence, Set, Tuple, Union
 
 import torch
 import torch.nn.functional as F
@@ -281,7 +281,7 @@ class VisionTransformer(nn.Module):
         x = torch.cat([self.cls_token.expand(b, -1, -1), x.reshape(b, gh * gw, c)], dim=1)
         return self.pos_drop(x + self.pos_embed)
 
-    def _run_blocks(self, x: torch.Tensor, blocks: Sequence[nn.Module]) -> Any:
+    def _run_blocks(self, x: torch.Tensor, blocks: Iterable[nn.Module]) -> Iterator[torch.Tensor]:
         """Yield each block's output, recomputing it in backward when gradient checkpointing is on."""
         ckpt = self.grad_checkpointing and torch.is_grad_enabled() and not torch.jit.is_scripting()
         for blk in blocks:
@@ -292,8 +292,8 @@ class VisionTransformer(nn.Module):
         """All tokens after the final norm, ``(N, 1 + L, D)``."""
         x = self.norm_pre(self.patch_drop(self._pos_embed(self.patch_embed(x))))
         if self.grad_checkpointing and torch.is_grad_enabled():
-            for x in self._run_blocks(x, self.blocks):
-                pass
+            for h in self._run_blocks(x, self.blocks):
+                x = h
         else:
             x = self.blocks(x)
         return self.norm(x)
@@ -321,7 +321,8 @@ class VisionTransformer(nn.Module):
         x = self.norm_pre(self.patch_drop(self._pos_embed(self.patch_embed(x))))
         blocks = self.blocks[:last + 1] if stop_early else self.blocks
         inter = []
-        for i, x in enumerate(self._run_blocks(x, blocks)):
+        for i, h in enumerate(self._run_blocks(x, blocks)):
+            x = h
             if i in picked:
                 inter.append(self.norm(x) if norm else x)
         p = self.num_prefix_tokens

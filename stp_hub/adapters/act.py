@@ -57,7 +57,7 @@ of the tokens) if ACT's sequence gets too long.
 from __future__ import annotations
 
 from types import SimpleNamespace
-from typing import Any, Dict, Optional, Sequence, Tuple
+from typing import TYPE_CHECKING, Any, Dict, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -65,6 +65,9 @@ from torch import nn
 
 from ..inference.extractor import FeatureExtractor
 from ..registry import IMAGENET_MEAN, IMAGENET_STD
+
+if TYPE_CHECKING:
+    from ..encoder import STPEncoder
 
 __all__ = ["STPBackbone", "swap_act_backbone"]
 
@@ -83,7 +86,10 @@ class STPBackbone(nn.Module):
         key: the output key ACT reads (``"feature_map"``).
     """
 
-    def __init__(self, encoder: nn.Module, *, input_mean: Optional[Sequence[float]] = IMAGENET_MEAN,
+    scale: torch.Tensor  # buffers, registered in __init__
+    shift: torch.Tensor
+
+    def __init__(self, encoder: STPEncoder, *, input_mean: Optional[Sequence[float]] = IMAGENET_MEAN,
                  input_std: Optional[Sequence[float]] = IMAGENET_STD, resize: Optional[Tuple[int, int]] = None,
                  pool: int = 1, key: str = "feature_map") -> None:
         super().__init__()
@@ -156,7 +162,7 @@ class STPBackbone(nn.Module):
                 f"resize={self.resize}, renormalise={self.renormalise}")
 
 
-def swap_act_backbone(act_model: nn.Module, encoder: nn.Module, **backbone_kwargs: Any) -> STPBackbone:
+def swap_act_backbone(act_model: nn.Module, encoder: STPEncoder, **backbone_kwargs: Any) -> STPBackbone:
     """Put an STP encoder into a constructed ACT model (LeRobot: ``policy.model``).
 
     Replaces ``act_model.backbone`` with :class:`STPBackbone` and ``encoder_img_feat_input_proj``

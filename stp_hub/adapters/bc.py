@@ -10,12 +10,15 @@ shuffled, the policy's mean action used at evaluation (paper, appendix Tab. "pol
 
 from __future__ import annotations
 
-from typing import Any, Callable, Iterator, List, Optional, Sequence, Union
+from typing import TYPE_CHECKING, Any, Callable, Iterator, List, Optional, Sequence, Union, cast
 
 import torch
 from torch import nn
 
-FuseSpec = Union[str, "ObservationEncoder", Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]  # noqa: F821
+if TYPE_CHECKING:  # at run time it is imported where it is used (_fuser)
+    from .observation import ObservationEncoder
+
+FuseSpec = Union[str, "ObservationEncoder", Callable[[torch.Tensor, torch.Tensor], torch.Tensor]]
 
 
 class BatchNormMLP(nn.Module):
@@ -47,8 +50,9 @@ class BatchNormMLP(nn.Module):
             self.fc_layers = nn.ModuleList(nn.Linear(sizes[i], sizes[i + 1]) for i in range(len(sizes) - 1))
             self.dropout = nn.Dropout(dropout)
             with torch.no_grad():  # "make weights small": the last layer starts near zero
-                self.fc_layers[-1].weight.mul_(1e-2)
-                self.fc_layers[-1].bias.mul_(1e-2)
+                last = cast(nn.Linear, self.fc_layers[-1])
+                last.weight.mul_(1e-2)
+                last.bias.mul_(1e-2)
         finally:
             if seed is not None:
                 torch.random.set_rng_state(gen_state)  # seeding the policy must not reseed the caller

@@ -33,7 +33,7 @@ import re
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Iterable, List, Mapping, Optional, Sequence, Tuple, Union, cast
 
 import numpy as np
 import torch
@@ -42,6 +42,7 @@ from torch import nn
 from .._atomic import atomic_write_bytes, remove_stale_temp_files
 from ..io.episodes import EPISODE_SUFFIXES, FOLDER_ARRAYS, Episode, read_episode
 from ..io.images import IMAGE_EXTENSIONS, image_files, natural_key
+from ..registry import DataConfig
 from ..store import file_record, sha256_file, verify_file
 from .feature_dataset import (
     MANIFEST_NAME,
@@ -197,14 +198,14 @@ class FeatureCache:
     @property
     def key(self) -> Dict[str, Any]:
         """Everything the cached features depend on, apart from the input files."""
-        arch = getattr(self.encoder, "arch", None)
+        arch: Any = getattr(self.encoder, "arch", None)
         dtype = getattr(self.encoder, "dtype", None) or next(self.encoder.parameters()).dtype
         return {
             "format_version": FORMAT_VERSION,
             "encoder": type(self.encoder).__name__,
             "weights": self.weights_id(),
             "arch": arch.to_dict() if hasattr(arch, "to_dict") else None,
-            "data_config": self.encoder.data_config.to_dict(),
+            "data_config": cast(DataConfig, self.encoder.data_config).to_dict(),
             "dtype": str(dtype),
             "image_keys": list(self.image_keys),
         }
@@ -437,7 +438,8 @@ class FeatureCache:
         result, k = [], 0
         for ep in episodes:
             v = len(ep.images)
-            result.append(torch.stack(outs[k:k + v], 1).contiguous())  # type: ignore[misc]
+            done = cast(List[torch.Tensor], outs[k:k + v])  # every slot was filled by its group above
+            result.append(torch.stack(done, 1).contiguous())
             k += v
         return result
 

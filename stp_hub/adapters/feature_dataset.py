@@ -58,7 +58,8 @@ def tensors_sha256(tensors: Mapping[str, torch.Tensor]) -> str:
     for k, t in sorted(tensors.items()):
         t = t.detach()
         h.update(f"{k}|{t.dtype}|{tuple(t.shape)}\n".encode())
-        h.update(t.to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy())
+        # ndarray is a buffer; numpy's stubs declare __buffer__ only on Python >= 3.12
+        h.update(t.to("cpu").contiguous().reshape(-1).view(torch.uint8).numpy())  # type: ignore[arg-type]
     return h.hexdigest()
 
 

@@ -23,7 +23,7 @@ also works; it runs the encoder once per sub-environment instead of once per ste
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any, Dict, Optional, Sequence, Tuple, Union
+from typing import Any, Dict, Optional, Sequence, Tuple, Union, cast
 
 import numpy as np
 import torch
@@ -78,7 +78,7 @@ def _is_image_box(space: Any) -> bool:
     return isinstance(space, spaces.Box) and len(space.shape) == 3 and 3 in (space.shape[0], space.shape[-1])
 
 
-def _image_box_layout(space: spaces.Box, name: str) -> bool:
+def _image_box_layout(space: Any, name: str) -> bool:
     if not _is_image_box(space):
         raise ValueError(f"{name} must be an image Box of shape (H, W, 3) or (3, H, W), found {space}")
     return space.shape[-1] == 3  # channels-last wins when both readings are possible (gym's convention)
@@ -273,7 +273,8 @@ class STPVectorObservation(_HistoryMixin, VectorObservationWrapper):
                 self._history = new
         else:
             proprio = self._layout.proprio(obs, True)
-        return self._fused(self._history, proprio)
+        # set just above, or by an earlier call when no row restarts (checked at the top)
+        return self._fused(cast(torch.Tensor, self._history), proprio)
 
 
 __all__: Sequence[str] = ("STPObservation", "STPVectorObservation")

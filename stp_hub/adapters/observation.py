@@ -21,7 +21,7 @@ reference harness. Both modes give ``T * D`` numbers per view.
 
 from __future__ import annotations
 
-from typing import Any, Optional, Sequence, Union
+from typing import Any, Optional, Sequence, Union, cast
 
 import numpy as np
 import torch
@@ -104,7 +104,7 @@ class ObservationEncoder(nn.Module):
         self.views, self.frames, self.proprio_dim = int(views), int(frames), int(proprio_dim)
         self.fuse = check_fuse(fuse)
         self.prenormalised = bool(prenormalised)
-        self.feature_dim = int(encoder.embed_dim)
+        self.feature_dim = int(cast(int, encoder.embed_dim))  # checked above; nn.Module types it Tensor | Module
         #: Width of the output vector: ``views * frames * feature_dim + proprio_dim``.
         self.output_dim = fused_dim(self.feature_dim, views=self.views, frames=self.frames,
                                     proprio_dim=self.proprio_dim)

@@ -18,8 +18,9 @@ _EPOCHS = itertools.count()
 
 
 def _eager(model: nn.Module, kind: str) -> Callable[..., torch.Tensor]:
+    vit: Any = model  # any timm-style ViT; nn.Module types its attributes as Tensor | Module
     if kind == "tokens":
-        return model.forward_features
+        return vit.forward_features
     if kind == "uint8":
         return lambda x, *folded: forward_features_uint8(model, x, *folded)
     raise ValueError(f"unknown feature kind {kind!r}")
@@ -119,7 +120,8 @@ class InferenceCompiler:
         fn = self.compiled["fn"]
         if x.device.type != "cpu":
             return fn(kind, x, *extra)
-        p = model.patch_embed.patch_size
+        vit: Any = model  # any timm-style ViT; nn.Module types its attributes as Tensor | Module
+        p = vit.patch_embed.patch_size
         ph, pw = (p, p) if isinstance(p, int) else p
         tokens = getattr(model, "num_prefix_tokens", 1) + (x.shape[-2] // ph) * (x.shape[-1] // pw)
         return in_row_chunks(lambda chunk, *e: fn(kind, chunk, *e), x, tokens, *extra)

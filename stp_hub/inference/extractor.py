@@ -73,7 +73,7 @@ class FeatureExtractor:
     @property
     def preprocessor(self) -> Preprocessor:
         """The :class:`Preprocessor` of the model's current data config (rebuilt if it is replaced)."""
-        cfg = self.model.data_config
+        cfg: Any = self.model.data_config  # a DataConfig (checked in __init__); torch types it Tensor | Module
         if self._pre is None or self._pre.cfg != cfg:
             self._pre = Preprocessor(cfg)
         return self._pre
@@ -174,7 +174,7 @@ class FeatureExtractor:
         return pre.resize_batches(parsed, step), -(-n // step)
 
     def _features(self, x: torch.Tensor, output: str, *, raw: bool, hooked: bool = False) -> torch.Tensor:
-        m = self.model
+        m: Any = self.model  # an STPEncoder or any module (see __call__); torch types its attributes Tensor | Module
         if hooked or not hasattr(m, "forward_tokens"):
             # a generic module's forward is its [CLS] feature; hooks on the model see a normal call
             return m(x)

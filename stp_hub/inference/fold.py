@@ -7,7 +7,7 @@ computed in float64 and rounded once to the weights' dtype.
 
 from __future__ import annotations
 
-from typing import Optional, Sequence, Tuple
+from typing import Any, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -55,8 +55,9 @@ class FoldedPatchEmbed:
         return self._memo._value
 
     def __call__(self, model: nn.Module) -> Folded:
-        proj = model.patch_embed.proj
-        cfg = model.data_config
+        vit: Any = model  # any ViT that can_fold() accepts (STPEncoder, timm's dynamic-size ViT)
+        proj = vit.patch_embed.proj
+        cfg = vit.data_config
         sources = (proj.weight,) if proj.bias is None else (proj.weight, proj.bias)
 
         def build() -> Folded:
@@ -71,14 +72,15 @@ def forward_features_uint8(model: nn.Module, x: torch.Tensor, weight: torch.Tens
 
     The same modules as ``forward_features``; only the patch-embed conv uses the folded weights.
     """
-    proj = model.patch_embed.proj
+    vit: Any = model  # any ViT that can_fold() accepts (STPEncoder, timm's dynamic-size ViT)
+    proj = vit.patch_embed.proj
     x = F.conv2d(x.to(weight.dtype), weight, bias, stride=proj.stride)
-    x = model.patch_embed.norm(x.permute(0, 2, 3, 1))  # NHWC, as the dynamic-size patch embed returns
-    x = model._pos_embed(x)
-    x = model.patch_drop(x)
-    x = model.norm_pre(x)
-    x = model.blocks(x)
-    return model.norm(x)
+    x = vit.patch_embed.norm(x.permute(0, 2, 3, 1))  # NHWC, as the dynamic-size patch embed returns
+    x = vit._pos_embed(x)
+    x = vit.patch_drop(x)
+    x = vit.norm_pre(x)
+    x = vit.blocks(x)
+    return vit.norm(x)
 
 
 __all__ = ["can_fold", "fold_patch_embed", "FoldedPatchEmbed", "forward_features_uint8"]

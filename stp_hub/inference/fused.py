@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 import warnings
 import weakref
-from typing import Any, Callable, Dict, Iterable, Optional
+from typing import Any, Callable, Dict, Iterable, Optional, cast
 
 import torch
 import torch.nn.functional as F
@@ -102,7 +102,7 @@ def _plain_weight(lin: nn.Linear, rows: int) -> torch.Tensor:
     return lin.weight
 
 
-def fused_block(blk: nn.Module, x: torch.Tensor, weight: Callable[[nn.Linear, int], torch.Tensor]) -> torch.Tensor:
+def fused_block(blk: Block, x: torch.Tensor, weight: Callable[[nn.Linear, int], torch.Tensor]) -> torch.Tensor:
     """One block as oneDNN ops: bias, GELU and the residual adds ride in the matmuls.
 
     The same computation as ``Block.forward`` (same modules, weights and SDPA call); only the
@@ -140,7 +140,7 @@ class FusedBlocks(nn.Sequential):
 
     fuse: bool = True
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:  # type: ignore[override]
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
         if not self.can_fuse(x):
             return super().forward(x)
         try:
@@ -152,7 +152,7 @@ class FusedBlocks(nn.Sequential):
     def _fused(self, x: torch.Tensor) -> torch.Tensor:
         weight = self._packed_weight if x.dtype == torch.bfloat16 else _plain_weight
         for blk in self:
-            x = fused_block(blk, x, weight)
+            x = fused_block(cast(Block, blk), x, weight)  # can_fuse checked each is a plain Block
         return x
 
     def _packed_weight(self, lin: nn.Linear, rows: int) -> torch.Tensor:
@@ -165,7 +165,7 @@ class FusedBlocks(nn.Sequential):
         memos = self.__dict__.get("_packed")
         if memos is None:
             memos = self.__dict__["_packed"] = weakref.WeakKeyDictionary()
-        memo = memos.get(lin)
+        memo: Optional[TensorMemo[torch.Tensor]] = memos.get(lin)
         if memo is None:
             memo = memos[lin] = TensorMemo()
         w = lin.weight

@@ -25,7 +25,7 @@ import os
 import random
 import re
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Union, cast
 
 import numpy as np
 import torch
@@ -75,7 +75,8 @@ def atomic_link(src: PathLike, dst: PathLike) -> Path:
 # ---------------------------------------------------------------------------- RNG states
 def capture_rng_state(device: Optional[torch.device] = None) -> Dict[str, Any]:
     """This process's RNG states as tensors, lists and numbers (``weights_only``-safe)."""
-    np_state = np.random.get_state()
+    # The legacy tuple (the default); numpy's stubs type it as tuple-or-dict.
+    np_state = cast(Tuple[Any, ...], np.random.get_state())
     py_state = random.getstate()
     state: Dict[str, Any] = {
         "torch": torch.get_rng_state(),

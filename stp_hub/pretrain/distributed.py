@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
-from typing import Any, Iterator, Tuple
+from typing import Any, Dict, Iterator, Tuple
 
 import torch
 from torch.utils.data import DistributedSampler
@@ -67,7 +67,7 @@ def wrap_ddp(model: torch.nn.Module, dist_info: DistInfo) -> torch.nn.Module:
     from torch.nn.parallel import DistributedDataParallel as DDP
 
     # The only buffers are the fixed sin-cos tables: identical everywhere, never synced per step.
-    sync = ({"forward_sync_buffers": False} if "forward_sync_buffers" in inspect.signature(DDP).parameters
+    sync: Dict[str, Any] = ({"forward_sync_buffers": False} if "forward_sync_buffers" in inspect.signature(DDP).parameters
             else {"broadcast_buffers": False})
     cuda = dist_info.device.type == "cuda"
     return DDP(model, device_ids=[dist_info.local_rank] if cuda else None, gradient_as_bucket_view=True, **sync)

@@ -17,13 +17,16 @@ from __future__ import annotations
 import dataclasses
 import os
 from pathlib import Path
-from typing import Any, Dict, Mapping, Optional, Tuple, Union
+from typing import TYPE_CHECKING, Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
 
 from ..errors import CheckpointError
 from ..registry import ArchConfig, DataConfig, DecoderConfig, is_registered, variant_for_arch
 from . import checkpointing as ckio
+
+if TYPE_CHECKING:  # imported at run time where used, so the CLI stays light
+    from .model import STPPretrainModel
 
 __all__ = ["load_model_from_checkpoint", "export_encoder", "write_published_pth"]
 
@@ -43,7 +46,7 @@ def _infer_decoder(sd: Mapping[str, torch.Tensor]) -> DecoderConfig:
 def load_model_from_checkpoint(source: PathLike, *, arch: Optional[ArchConfig] = None,
                                decoder: Optional[DecoderConfig] = None,
                                device: Union[str, torch.device, None] = None, **hub: Any
-                               ) -> Tuple["torch.nn.Module", Dict[str, Any]]:
+                               ) -> Tuple[STPPretrainModel, Dict[str, Any]]:
     """An :class:`~stp_hub.pretrain.model.STPPretrainModel` and what is known about its origin.
 
     ``source``: a run directory (its latest checkpoint), a ``stp-pretrain`` checkpoint (its
@@ -144,7 +147,7 @@ def export_encoder(source: PathLike, out_dir: PathLike, *, pth: Optional[PathLik
     return result
 
 
-def write_published_pth(model: "torch.nn.Module", path: PathLike, *, epoch: int = 0,
+def write_published_pth(model: STPPretrainModel, path: PathLike, *, epoch: int = 0,
                         args: Optional[Mapping[str, Any]] = None, note: str = "") -> Path:
     """``{'model': published_state_dict(), 'epoch', 'args' (plain dict), 'note'}``, like ``stp_vitb.pth``, atomically.
 

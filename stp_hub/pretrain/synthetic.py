@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import os
 from fractions import Fraction
-from typing import Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple, Union, cast
 
 import numpy as np
 
@@ -38,7 +38,7 @@ def _reflect(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
 
 
 def shape_tracks(T: int, H: int, W: int, seed: int = 0,
-                 n_shapes: Optional[int] = None) -> List[Dict[str, object]]:
+                 n_shapes: Optional[int] = None) -> List[Dict[str, Any]]:
     """The shapes of an episode and their top-left positions per frame.
 
     Returns one dict per shape with ``kind`` ("square" or "disc"), ``size`` (pixels),
@@ -87,10 +87,10 @@ def make_moving_shapes_episode(T: int, H: int, W: int, seed: int = 0,
     frames[:] = _BACKGROUND
     yy, xx = np.mgrid[0:H, 0:W]
     for tr in tracks:
-        size = int(tr["size"])  # type: ignore[arg-type]
+        size = int(tr["size"])
         color = tr["color"]
         r = (size - 1) / 2.0
-        yx = np.rint(tr["yx"]).astype(np.int64)  # type: ignore[union-attr]
+        yx = np.rint(tr["yx"]).astype(np.int64)
         for t in range(T):
             y0, x0 = int(yx[t, 0]), int(yx[t, 1])
             if tr["kind"] == "square":
@@ -140,9 +140,9 @@ def make_moving_shapes_video(path: Union[str, "os.PathLike[str]"], n_frames: int
     path = os.fspath(path)
     container = av.open(path, mode="w")
     try:
-        stream = container.add_stream(name, rate=fps)
+        stream = cast("av.VideoStream", container.add_stream(name, rate=fps))  # name is a video encoder
         stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
-        options = {"bf": str(int(bframes)), "g": str(int(gop))}
+        options: Dict[str, object] = {"bf": str(int(bframes)), "g": str(int(gop))}  # as PyAV types Stream.options
         if name == "libx264":
             options.update({"crf": str(int(crf)), "preset": "fast"})
         else:

@@ -29,7 +29,7 @@ import math
 import os
 import time
 from pathlib import Path
-from typing import Any, Deque, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Deque, Dict, List, Mapping, Optional, Sequence, cast
 
 import numpy as np
 import torch
@@ -70,7 +70,7 @@ def configure_attention(model: "torch.nn.Module", mode: str, device: torch.devic
     fused = device.type == "cuda" if mode == "auto" else mode == "fused"
     for m in model.modules():
         if hasattr(m, "fused_attn"):
-            m.fused_attn = fused
+            m.fused_attn = fused  # type: ignore[assignment]  # torch types Module attributes as Tensor | Module
     return fused
 
 
@@ -142,7 +142,8 @@ class Trainer:
         self.net: torch.nn.Module = self.model
         if d.distributed:
             self.net = wrap_ddp(self.model, d)
-        self.run_dir = Path(cfg.out).expanduser() if cfg.out else Path(cfg.resume).parent
+        # PretrainConfig requires out or resume
+        self.run_dir = Path(cfg.out).expanduser() if cfg.out else Path(cast(str, cfg.resume)).parent
         if d.is_main:
             self._open_run_dir()
 
@@ -212,7 +213,7 @@ class Trainer:
         cfg = self.cfg
         opts = self._model_options()
         torch.manual_seed(cfg.seed)  # a from-scratch init is a function of the seed
-        hub = {"local_files_only": True if cfg.offline else None, "revision": cfg.revision}
+        hub: Dict[str, Any] = {"local_files_only": True if cfg.offline else None, "revision": cfg.revision}
         if cfg.resume:
             model = STPPretrainModel(self.arch, self.decoder, **opts)  # weights come from the checkpoint
         elif cfg.init is not None:
@@ -398,9 +399,9 @@ class Trainer:
                     m = self.train_step(micro, step)
                     step += 1
                     done_pairs += self.effective_batch
-                    self.epoch_failed += m["n_failed"]
+                    self.epoch_failed += int(m["n_failed"])  # an int in train_step's float-valued dict
                     window_steps += 1
-                    window_failed += m["n_failed"]
+                    window_failed += int(m["n_failed"])
                     window_sums += (m["loss"], m["loss_current"], m["loss_future"])
                     self.history.append({"step": step, **m})
                     bar.update(1)

@@ -10,7 +10,7 @@ structure the model predicted, in the target's brightness and contrast.
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple, cast
 
 import numpy as np
 import torch
@@ -50,7 +50,8 @@ def _as_batch(x: Any, size: Optional[int], mean: Sequence[float], std: Sequence[
 
     if size is None:
         raise ValueError("raw images need a size to be resized to (size=...)")
-    pre = Preprocessor(DataConfig(input_size=(size, size), mean=tuple(mean), std=tuple(std)))
+    rgb = Tuple[float, float, float]  # per-channel values, as the caller gave them
+    pre = Preprocessor(DataConfig(input_size=(size, size), mean=cast(rgb, tuple(mean)), std=cast(rgb, tuple(std))))
     return pre(x)
 
 
@@ -133,7 +134,8 @@ def render_prediction_grid(model: Any, current: Any, future: Any, *, noise_curre
         arr = np.rint(panels[key] * 255.0).astype(np.uint8)
         img = Image.fromarray(arr, "RGB")
         if scale != 1:
-            img = img.resize((w, h), Image.NEAREST)
+            # Image.Resampling is Pillow >= 9.1; the stubs drop the old name, 9.0 lacks the new one
+            img = img.resize((w, h), Image.NEAREST)  # type: ignore[attr-defined]
         canvas.paste(img, (left, top))
     if labels:
         draw = ImageDraw.Draw(canvas)
