@@ -249,42 +249,45 @@ def test_full_disk(existing, tmp_path, tiny_model_dir):
     assert temp_leftovers(tmp_path) == []
 
 
-def _start_slow_extract(tmp_path, tiny_model_dir, out, n=400, prefix="img"):
-    imgs = _images(tmp_path / f"imgs_{prefix}", n, prefix, size=(400, 400))
-    cmd = cli_cmd("stp-hub", *_extract(tiny_model_dir, str(imgs), "--out", str(out), "--batch-size", "8"))
+def _start_slow_extract(tmp_path, tiny_model_dir, out, n=400, prefix="img", size=(400, 400), batch=8):
+    imgs = _images(tmp_path / f"imgs_{prefix}", n, prefix, size=size)
+    cmd = cli_cmd("stp-hub", *_extract(tiny_model_dir, str(imgs), "--out", str(out), "--batch-size", str(batch)))
     return subprocess.Popen(cmd, env=_env(tmp_path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
+def _reading_images(pid: int, prefix: str) -> bool:
+    """Whether the process has an input image open right now: it is mid-extract."""
+    try:
+        return any(prefix in os.readlink(f"/proc/{pid}/fd/{fd}") for fd in os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return False
+
+
 @pytest.mark.slow
+@pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to see the run reading its inputs")
 @pytest.mark.parametrize("sig", [case("SIGINT", signal.SIGINT, expect="exit 130, one stp-hub line, no output, no temp"),
-                                 case("SIGTERM", signal.SIGTERM, expect="exit non-zero, no output, no temp"),
+                                 case("SIGTERM", signal.SIGTERM, expect="exit 143, one stp-hub line, no output, no temp"),
                                  case("SIGKILL", signal.SIGKILL, expect="no output that looks complete; the rerun cleans up")])
 def test_signal_mid_extract(sig, tmp_path, tiny_model_dir, tiny_enc):
     out = tmp_path / "o.npy"
-    proc = _start_slow_extract(tmp_path, tiny_model_dir, out)
-    err_lines = []
-    import threading
-
-    def pump():
-        for line in iter(lambda: proc.stderr.read(64), ""):
-            err_lines.append(line)
-
-    t = threading.Thread(target=pump, daemon=True)
-    t.start()
-    assert wait_for(lambda: "img/s" in "".join(err_lines) or "/400" in "".join(err_lines), 60), "".join(err_lines)
+    proc = _start_slow_extract(tmp_path, tiny_model_dir, out, n=60, size=(2000, 2000), batch=2)
+    assert wait_for(lambda: _reading_images(proc.pid, "imgs_img") or proc.poll() is not None, 120)
+    assert proc.poll() is None, proc.communicate()
     proc.send_signal(sig)
-    rc = proc.wait(30)
-    t.join(5)
-    err = "".join(err_lines)
+    _, err = proc.communicate(timeout=60)
+    rc = proc.returncode
     assert rc != 0 and "Traceback" not in err, err
+    lines = [ln for ln in err.splitlines() if ln.strip()]
     if sig == signal.SIGINT:
-        assert rc == 130 and err.rstrip().splitlines()[-1].split("\r")[-1].startswith("stp-hub: "), err
+        assert rc == 130 and lines[-1].startswith("stp-hub: interrupted"), err
+    elif sig == signal.SIGTERM:
+        assert rc == 143 and lines[-1].startswith("stp-hub: terminated"), err
     assert not out.exists() and not _sidecar(out).exists()
     if sig != signal.SIGKILL:
         assert temp_leftovers(tmp_path) == []
-    # a rerun completes and leaves no temp file behind, whatever the killed run left
+    # a rerun completes and leaves no temp or lock file behind, whatever the killed run left
     imgs = tmp_path / "imgs_img"
-    for p in sorted(imgs.iterdir())[20:]:
+    for p in sorted(imgs.iterdir())[2:]:
         p.unlink()
     again = run_cli_subprocess("stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(out), "--quiet"),
                                env=_env(tmp_path))
