@@ -17,6 +17,10 @@ from .fused import in_row_chunks
 _EPOCHS = itertools.count()
 
 
+def _new_epoch() -> str:
+    return f"weights-{next(_EPOCHS)}"
+
+
 def _eager(model: nn.Module, kind: str) -> Callable[..., torch.Tensor]:
     vit: Any = model  # any timm-style ViT; nn.Module types its attributes as Tensor | Module
     if kind == "tokens":
@@ -37,14 +41,16 @@ class InferenceCompiler:
     owner calls :meth:`invalidate` whenever they may change (``load_state_dict``, ``unfreeze``,
     ``.to()``): that drops the compiled callable and bumps :attr:`epoch`, which the traced function
     branches on so dynamo guards on it (the same tensors refilled in place would otherwise pass
-    every guard and run with the old values). The compiled callable is never pickled or
+    every guard and run with the old values). The epoch is a string, not an int: dynamo turns an
+    int that changed between calls into a symbolic value (automatic dynamic) and stops guarding
+    on it, while strings are always guarded by value. The compiled callable is never pickled or
     deep-copied: a copy compiles its own.
     """
 
     def __init__(self) -> None:
         self.opts: Optional[Dict[str, Any]] = None
         self.compiled: Optional[Dict[str, Any]] = None
-        self.epoch = next(_EPOCHS)
+        self.epoch = _new_epoch()
 
     @property
     def enabled(self) -> bool:
@@ -59,7 +65,7 @@ class InferenceCompiler:
     def invalidate(self) -> None:
         """Weights, dtype or device changed: the next call recompiles (the settings stay)."""
         self.compiled = None
-        self.epoch = next(_EPOCHS)
+        self.epoch = _new_epoch()
 
     def _compile(self, model: nn.Module) -> None:
         opts = self.opts
@@ -67,7 +73,7 @@ class InferenceCompiler:
             return
 
         def traced(kind: str, x: torch.Tensor, *extra: Any) -> torch.Tensor:
-            if self.epoch < 0:
+            if self.epoch == "":
                 raise AssertionError("unreachable")
             return _eager(model, kind)(x, *extra)
 
@@ -128,7 +134,7 @@ class InferenceCompiler:
 
     def __getstate__(self) -> Dict[str, Any]:
         # the compiled callable is bound to one model instance and is not picklable
-        return {"opts": self.opts, "compiled": None, "epoch": next(_EPOCHS)}
+        return {"opts": self.opts, "compiled": None, "epoch": _new_epoch()}
 
 
 __all__ = ["InferenceCompiler"]

@@ -142,7 +142,7 @@ class FeatureExtractor:
             cuda = device.type == "cuda"
             outs: List[torch.Tensor] = []
             for x in batches:
-                if cuda and x.device.type == "cpu":
+                if cuda and isinstance(x, torch.Tensor) and x.device.type == "cpu":
                     x = x.pin_memory()
                 if self.normalised:
                     x = self._normalised_input(x, device, dtype)
