@@ -323,11 +323,12 @@ def _config_entry(stp: Mapping[str, Any], key: str, cls: Any, config: Path) -> A
 
 
 # ---------------------------------------------------------------------------- checking
-def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None) -> Tuple[Dict[str, torch.Tensor], ArchConfig]:
+def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None, *,
+                       check_values: bool = True) -> Tuple[Dict[str, torch.Tensor], ArchConfig]:
     """The checked encoder tensors of a checkpoint (decoders dropped) and its architecture.
 
     Keys and shapes are checked strictly against the encoder layout; the stored position
-    table must be the fixed sin-cos formula.
+    table must be the fixed sin-cos formula; with ``check_values`` every tensor must be finite.
     """
     enc, _dec, other = split_encoder(ckpt.state_dict)
     if arch is None:
@@ -343,7 +344,8 @@ def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None) -> T
     if bad_dtype:
         raise CheckpointError(f"{ckpt.path}: tensors must be floating point, found {enc[bad_dtype[0]].dtype} "
                               f"in {bad_dtype[:3]}")
-    check_finite(enc, ckpt.path)
+    if check_values:  # skipped only for stp_hub's own hash-verified conversions, scanned when written
+        check_finite(enc, ckpt.path)
     check_pos_embed(enc["pos_embed"], arch, where=str(ckpt.path))
     if enc["pos_embed"].dtype != torch.float32:  # a half-precision file holds a rounded copy
         enc["pos_embed"] = sincos_pos_table(*arch.grid_size, arch.embed_dim)
@@ -381,7 +383,10 @@ def _arch_of_bare(ckpt: Checkpoint, enc: Mapping[str, torch.Tensor]) -> ArchConf
 def check_finite(sd: Mapping[str, torch.Tensor], where: Any) -> None:
     """Refuse NaN/Inf weights: they would give NaN features with no error."""
     for k, v in sd.items():
-        if v.is_floating_point() and not bool(torch.isfinite(v).all()):
+        if not v.is_floating_point() or v.numel() == 0:
+            continue
+        lo, hi = torch.aminmax(v.detach())  # one pass, no mask: NaN propagates, Inf shows as an extreme
+        if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
             n = int((~torch.isfinite(v)).sum())
             raise CheckpointError(f"{where}: tensor '{k}' holds {n} non-finite value(s) (NaN or Inf) of "
                                   f"{v.numel()}; the weights are damaged (training diverged, or the file is "

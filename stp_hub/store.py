@@ -35,7 +35,7 @@ PathLike = Union[str, "os.PathLike[str]"]
 ENV_VERIFY = "STP_HUB_VERIFY"
 _HASH_CHUNK = 8 << 20
 
-__all__ = ["ContentStore", "sha256_file", "stat_key", "file_record", "verify_file", "ENV_VERIFY"]
+__all__ = ["ContentStore", "sha256_file", "stat_key", "file_record", "verify_file", "full_verification", "ENV_VERIFY"]
 
 
 def sha256_file(path: PathLike) -> str:
@@ -55,6 +55,11 @@ def stat_key(path: Path) -> str:
     return f"{st.st_size}:{st.st_mtime_ns}:{st.st_ino}"
 
 
+def full_verification() -> bool:
+    """``STP_HUB_VERIFY=full``: re-hash cached files (and re-scan cached weights) on every read."""
+    return os.environ.get(ENV_VERIFY, "").strip().lower() == "full"
+
+
 def file_record(path: Path) -> Dict[str, Any]:
     """What a cache records about a file it wrote: size, sha256, and the stat it was hashed at."""
     return {"size": path.stat().st_size, "sha256": sha256_file(path), "verified_stat": stat_key(path)}
@@ -69,8 +74,7 @@ def verify_file(path: Path, record: Dict[str, Any]) -> bool:
     """
     if path.stat().st_size != record.get("size"):
         raise ValueError("its size changed")
-    full = os.environ.get(ENV_VERIFY, "").lower() == "full"
-    if not full and record.get("verified_stat") == stat_key(path):
+    if not full_verification() and record.get("verified_stat") == stat_key(path):
         return False
     if sha256_file(path) != record.get("sha256"):
         raise ValueError("its content hash changed")

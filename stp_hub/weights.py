@@ -21,6 +21,7 @@ from .errors import CheckpointError, InvalidInputError
 from .registry import ArchConfig, DataConfig, ModelVariant, get_variant, resolve_source, variant_for_arch
 from .serialization import WEIGHTS_NAME, safetensors_metadata, save_safetensors_atomic
 from .sources import FileSource, FolderSource, HubRepoSource, RegistrySource, Source, parse_source
+from .store import full_verification
 
 logger = logging.getLogger(__name__)
 
@@ -138,7 +139,9 @@ def _read_cached(path: Any, arch: Optional[ArchConfig], dtype: Optional[torch.dt
         cache.discard(identity)
         return None
     try:
-        sd, found_arch = encoder_state_dict(ckpt, arch or ckpt.arch)
+        # the conversion was scanned for non-finite weights when it was written, and its bytes
+        # are hash-verified: the scan is repeated only at STP_HUB_VERIFY=full
+        sd, found_arch = encoder_state_dict(ckpt, arch or ckpt.arch, check_values=full_verification())
     except CheckpointError:  # a good entry that does not fit the requested arch: keep it
         return None
     return sd, found_arch, str(ckpt.metadata.get("source_container", "?"))
