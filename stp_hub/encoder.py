@@ -288,11 +288,13 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
     @classmethod
     def _from_pretrained(cls, *, model_id: str, revision: Optional[str], cache_dir: Any, force_download: bool,
                          local_files_only: bool, token: Union[str, bool, None], **load_kwargs: Any) -> "STPEncoder":
-        """A folder, hub repo id (stp_hub's format, or the authors' repo) or any ``load_stp`` source.
+        """The mixin's hook: a local folder or a hub repo id (stp_hub's format, or the authors' repo).
 
-        ``force_download`` reaches ``hf_hub_download``. Loading is strict: a missing or extra
-        tensor is an error. ``load_kwargs``: ``device``, ``dtype``, ``arch``, ``repo_id``,
-        ``stp_cache_dir`` (as for :func:`stp_hub.load_stp`).
+        huggingface_hub's public ``from_pretrained`` first looks for ``config.json`` in the folder
+        or repo, so it takes what the mixin takes; registry names and single files go through
+        :func:`stp_hub.load_stp`. ``force_download`` reaches ``hf_hub_download``. Loading is strict:
+        a missing or extra tensor is an error. ``load_kwargs``: ``device``, ``dtype``, ``arch``,
+        ``repo_id``, ``stp_cache_dir`` (as for :func:`stp_hub.load_stp`).
         """
         from .sources import parse_source
         from .weights import load_weights
@@ -333,3 +335,16 @@ def build_encoder(arch: ArchConfig, state_dict: Optional[Mapping[str, torch.Tens
     if device is not None or torch_dtype is not None:
         enc.to(device=device, dtype=torch_dtype)
     return enc
+
+
+def __getattr__(name: str) -> Any:
+    """Names that moved to :mod:`stp_hub.inference` keep working for this release, with a warning."""
+    if name == "FUSED_ROWS":
+        import warnings
+
+        from .inference import fused
+
+        warnings.warn("stp_hub.encoder.FUSED_ROWS moved to stp_hub.inference.fused.FUSED_ROWS",
+                      DeprecationWarning, stacklevel=2)
+        return fused.FUSED_ROWS
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
