@@ -90,28 +90,14 @@ def write_features(out: Path, feats: Any, files: Sequence[str], meta: Dict[str, 
 
 
 def check_device(spec: Optional[str]) -> None:
-    """``--device`` checked before any work: a device torch knows, and one this machine has."""
-    if spec is None:
-        return
-    import torch
-
-    from .errors import DeviceUnavailableError
+    """``--device`` checked before any work (the library's check, in the CLI's words)."""
+    from ._runtime import check_device as check
+    from .errors import InvalidInputError
 
     try:
-        dev = torch.device(spec)
-    except (RuntimeError, ValueError, TypeError):
+        check(spec)
+    except InvalidInputError:
         raise CLIError(f"--device {spec!r} is not a device; use e.g. cpu, cuda, cuda:1 or mps") from None
-    if dev.type == "cuda":
-        if not torch.cuda.is_available():
-            raise DeviceUnavailableError(f"--device {spec}: CUDA is not available on this machine (torch "
-                                         f"{torch.__version__}); use --device cpu, or install a CUDA build of torch")
-        if dev.index is not None and dev.index >= torch.cuda.device_count():
-            raise DeviceUnavailableError(f"--device {spec}: this machine has {torch.cuda.device_count()} CUDA "
-                                         f"device(s) (cuda:0 to cuda:{torch.cuda.device_count() - 1})")
-    elif dev.type == "mps" and not (getattr(torch.backends, "mps", None) and torch.backends.mps.is_available()):
-        raise DeviceUnavailableError(f"--device {spec}: MPS is not available on this machine; use --device cpu")
-    elif dev.type not in ("cpu", "cuda", "mps"):
-        raise DeviceUnavailableError(f"--device {spec}: stp-hub runs on cpu, cuda or mps, not {dev.type}")
 
 
 # ---------------------------------------------------------------------------- commands

@@ -24,7 +24,7 @@ import torch
 from torch import nn
 
 from ._atomic import atomic_path
-from .errors import STPHubError
+from .errors import InvalidInputError, InvalidInputTypeError, OutputExistsError, STPHubError
 
 if TYPE_CHECKING:  # imported at run time by _as_encoder only, so importing this module stays light
     from .encoder import STPEncoder
@@ -77,7 +77,7 @@ def _as_encoder(enc_or_source: Any, **load_kwargs: Any):
         from .loader import load_stp
 
         return load_stp(enc_or_source, device="cpu", dtype="fp32", **load_kwargs)
-    raise TypeError(f"export_onnx expects an STPEncoder or a model name/path, got {type(enc_or_source).__name__}")
+    raise InvalidInputTypeError(f"export_onnx expects an STPEncoder or a model name/path, got {type(enc_or_source).__name__}")
 
 
 def export_onnx(enc_or_source: Any, path: PathLike, *, dynamic_batch: bool = False, opset: int = DEFAULT_OPSET,
@@ -97,19 +97,19 @@ def export_onnx(enc_or_source: Any, path: PathLike, *, dynamic_batch: bool = Fal
     """
     target = Path(path)
     if target.suffix.lower() != ".onnx":
-        raise ValueError(f"the output file should end in .onnx, got {target.name!r}")
+        raise InvalidInputError(f"the output file should end in .onnx, got {target.name!r}")
     if target.exists() and not overwrite:
-        raise FileExistsError(f"{target} already exists; pass overwrite=True (--force on the command line) "
+        raise OutputExistsError(f"{target} already exists; pass overwrite=True (--force on the command line) "
                               "to replace it")
     if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        raise InvalidInputError(f"batch_size must be >= 1, got {batch_size}")
     if opset < 18:
-        raise ValueError(f"opset {opset} is too old for the torch.export-based exporter: use 18 or newer")
+        raise InvalidInputError(f"opset {opset} is too old for the torch.export-based exporter: use 18 or newer")
     enc = _as_encoder(enc_or_source, **load_kwargs)
     h, w = image_size or tuple(enc.data_config.input_size)
     p = enc.patch_size
     if h % p or w % p:
-        raise ValueError(f"image_size {h}x{w} is not a multiple of the patch size {p}")
+        raise InvalidInputError(f"image_size {h}x{w} is not a multiple of the patch size {p}")
     module = _ClsFeature(enc).eval()
     # batch 2 for a dynamic graph: torch.export specialises a dimension of size 1
     example = torch.randn(2 if dynamic_batch else batch_size, 3, h, w, generator=torch.Generator().manual_seed(0))

@@ -17,6 +17,7 @@ import torch
 
 from . import hub  # noqa: F401 -- ``stp_hub.loader.hub`` stays reachable
 from .encoder import DTypeLike, STPEncoder, build_encoder, resolve_dtype
+from .errors import InvalidInputTypeError, OutputExistsError
 from .registry import ArchConfig, ModelVariant, resolve_source
 from .serialization import write_encoder
 from .sources import HF_HUB_PREFIX, Source  # noqa: F401 -- HF_HUB_PREFIX: defined once, in sources
@@ -77,7 +78,7 @@ def save_pretrained(enc: STPEncoder, save_directory: PathLike, *, card: Union[bo
     to a float32 model. Each file is written atomically (:func:`stp_hub.serialization.write_encoder`).
     """
     if not isinstance(enc, STPEncoder):
-        raise TypeError(f"save_pretrained expects an STPEncoder, got {type(enc).__name__}")
+        raise InvalidInputTypeError(f"save_pretrained expects an STPEncoder, got {type(enc).__name__}")
     return write_encoder(enc, save_directory, card=card)
 
 
@@ -86,7 +87,7 @@ def convert(src: Union[PathLike, Source], dst_dir: PathLike, *, arch: Optional[A
     """Turn any published file (or registry name) into stp_hub's format in ``dst_dir``."""
     dst = Path(dst_dir)
     if dst.exists() and any(dst.iterdir()) and not overwrite:
-        raise FileExistsError(f"{dst} exists and is not empty; choose another folder or pass overwrite=True "
+        raise OutputExistsError(f"{dst} exists and is not empty; choose another folder or pass overwrite=True "
                               "(--force on the command line)")
     enc = load_stp(src, arch=arch, **load_kwargs)
     return save_pretrained(enc, dst)

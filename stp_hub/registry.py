@@ -13,7 +13,7 @@ import re
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Tuple
 
-from .errors import NoPretrainedWeightsError, UnknownModelError
+from .errors import InvalidInputError, NoPretrainedWeightsError, UnknownModelError
 
 IMAGENET_MEAN: Tuple[float, float, float] = (0.485, 0.456, 0.406)
 IMAGENET_STD: Tuple[float, float, float] = (0.229, 0.224, 0.225)
@@ -47,11 +47,11 @@ class DataConfig:
 
     def __post_init__(self) -> None:
         if self.resize_mode not in ("squash", "center_crop"):
-            raise ValueError(f"resize_mode must be 'squash' or 'center_crop', got {self.resize_mode!r}")
+            raise InvalidInputError(f"resize_mode must be 'squash' or 'center_crop', got {self.resize_mode!r}")
         if self.interpolation not in ("bicubic", "bilinear", "nearest"):
-            raise ValueError(f"interpolation must be bicubic, bilinear or nearest, got {self.interpolation!r}")
+            raise InvalidInputError(f"interpolation must be bicubic, bilinear or nearest, got {self.interpolation!r}")
         if not 0.0 < self.crop_pct <= 1.0:
-            raise ValueError(f"crop_pct must be in (0, 1], got {self.crop_pct}")
+            raise InvalidInputError(f"crop_pct must be in (0, 1], got {self.crop_pct}")
 
     def to_timm(self) -> Dict[str, Any]:
         """The same config in timm's ``pretrained_cfg`` vocabulary (``crop_mode='squash'``)."""
@@ -89,11 +89,11 @@ class ArchConfig:
 
     def __post_init__(self) -> None:
         if self.embed_dim % 4:
-            raise ValueError(f"embed_dim must be a multiple of 4 for the 2-D sin-cos table, got {self.embed_dim}")
+            raise InvalidInputError(f"embed_dim must be a multiple of 4 for the 2-D sin-cos table, got {self.embed_dim}")
         if self.embed_dim % self.num_heads:
-            raise ValueError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
+            raise InvalidInputError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
         if self.img_size % self.patch_size:
-            raise ValueError(f"img_size {self.img_size} is not a multiple of patch_size {self.patch_size}")
+            raise InvalidInputError(f"img_size {self.img_size} is not a multiple of patch_size {self.patch_size}")
 
     @property
     def grid_size(self) -> Tuple[int, int]:
@@ -149,7 +149,7 @@ _VARIANTS: Dict[str, ModelVariant] = {}
 def register_variant(variant: ModelVariant, *, overwrite: bool = False) -> ModelVariant:
     """Add a variant to the registry (for your own architectures or weight repos)."""
     if variant.name in _VARIANTS and not overwrite:
-        raise ValueError(f"a variant named {variant.name!r} is already registered; pass overwrite=True to replace it")
+        raise InvalidInputError(f"a variant named {variant.name!r} is already registered; pass overwrite=True to replace it")
     _VARIANTS[variant.name] = variant
     return variant
 

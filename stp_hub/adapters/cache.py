@@ -40,6 +40,7 @@ import torch
 from torch import nn
 
 from .._atomic import atomic_write_bytes, remove_stale_temp_files
+from ..errors import InvalidInputError, MissingFileError
 from ..io.episodes import EPISODE_SUFFIXES, FOLDER_ARRAYS, Episode, read_episode
 from ..io.images import IMAGE_EXTENSIONS, image_files, natural_key
 from ..registry import DataConfig
@@ -69,14 +70,14 @@ def find_episodes(root: PathLike) -> List[Path]:
     """The episodes under ``root``: its ``.npz``/``.npy`` files and image folders, naturally sorted."""
     root = Path(root).expanduser()
     if not root.is_dir():
-        raise FileNotFoundError(f"no episode folder at {root}")
+        raise MissingFileError(f"no episode folder at {root}")
     found = [p for p in root.iterdir()
              if (p.is_file() and p.suffix.lower() in ARRAY_SUFFIXES) or (p.is_dir() and image_files(p))]
     if not found:
         if image_files(root):
-            raise ValueError(f"{root} holds image files directly: it looks like one episode, not a folder of "
+            raise InvalidInputError(f"{root} holds image files directly: it looks like one episode, not a folder of "
                              f"episodes; pass it as a list, e.g. cache.build([{str(root)!r}])")
-        raise ValueError(f"no episodes in {root}: expected .npz/.npy files or folders of images")
+        raise InvalidInputError(f"no episodes in {root}: expected .npz/.npy files or folders of images")
     return sorted(found, key=lambda p: natural_key(p.name))
 
 
@@ -162,15 +163,15 @@ class FeatureCache:
         from .observation import ObservationEncoder
 
         if on_stale not in ("rebuild", "error"):
-            raise ValueError(f"on_stale must be 'rebuild' or 'error', got {on_stale!r}")
+            raise InvalidInputError(f"on_stale must be 'rebuild' or 'error', got {on_stale!r}")
         if weights_identity not in ("auto", "hash"):
-            raise ValueError(f"weights_identity must be 'auto' or 'hash', got {weights_identity!r}")
+            raise InvalidInputError(f"weights_identity must be 'auto' or 'hash', got {weights_identity!r}")
         if inputs not in ("stat", "content"):
-            raise ValueError(f"inputs must be 'stat' or 'content', got {inputs!r}")
+            raise InvalidInputError(f"inputs must be 'stat' or 'content', got {inputs!r}")
         if batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+            raise InvalidInputError(f"batch_size must be >= 1, got {batch_size}")
         if isinstance(image_keys, str) or not image_keys:
-            raise ValueError(f"image_keys must be a non-empty sequence of names, got {image_keys!r}")
+            raise InvalidInputError(f"image_keys must be a non-empty sequence of names, got {image_keys!r}")
         self.encoder = encoder
         # Features are computed by the same code as the online path, so cached and live agree.
         self._frames = ObservationEncoder(encoder)
@@ -232,11 +233,11 @@ class FeatureCache:
         else:
             paths = [Path(p).expanduser() for p in episodes]
         if not paths:
-            raise ValueError("no episodes given")
+            raise InvalidInputError("no episodes given")
         paths = [p.resolve() for p in paths]
         dup = {p for p in paths if paths.count(p) > 1}
         if dup:
-            raise ValueError(f"episode listed more than once: {sorted(map(str, dup))[0]}")
+            raise InvalidInputError(f"episode listed more than once: {sorted(map(str, dup))[0]}")
         return paths
 
     # ------------------------------------------------------------------ checking
@@ -319,7 +320,7 @@ class FeatureCache:
         stale_inputs = []
         for p in paths:
             if not p.exists():
-                raise FileNotFoundError(f"no episode at {p}")
+                raise MissingFileError(f"no episode at {p}")
             fp = input_fingerprint(p, self.inputs)
             entry = m["episodes"].get(str(p))
             bad = self._entry_problem(entry) if entry is not None and entry.get("input") == fp else "stale"
@@ -454,7 +455,7 @@ class FeatureCache:
         if reasons:
             m = self.read_manifest()
             if m is None or not m.get("order"):
-                raise FileNotFoundError(f"no feature cache in {self.cache_dir}: build it with "
+                raise MissingFileError(f"no feature cache in {self.cache_dir}: build it with "
                                         "FeatureCache(...).build(episodes)")
             if self.on_stale == "error":
                 raise self._stale_error(reasons)

@@ -16,7 +16,7 @@ from typing import Any, Dict, List, Mapping, Optional, Protocol, Sequence, Tuple
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import STPHubError
+from ..errors import InvalidInputError, MissingFileError, STPHubError
 
 logger = logging.getLogger("stp_hub.adapters.cache")
 
@@ -97,7 +97,7 @@ class DemoFeatureDataset(Dataset):
 
     def __init__(self, source: Union[CheckedCache, PathLike], frames: int = 1, *, require_actions: bool = True) -> None:
         if not isinstance(frames, int) or frames < 1:
-            raise ValueError(f"frames must be an integer >= 1, got {frames!r}")
+            raise InvalidInputError(f"frames must be an integer >= 1, got {frames!r}")
         self.frames = frames
         if not isinstance(source, (str, os.PathLike)):  # a FeatureCache (this module sits below it)
             episodes = source.load()
@@ -105,26 +105,26 @@ class DemoFeatureDataset(Dataset):
             cache_dir = Path(source).expanduser()
             m = _read_manifest(cache_dir)
             if m is None:
-                raise FileNotFoundError(f"no feature cache in {cache_dir} (build one with FeatureCache(...).build(...))")
+                raise MissingFileError(f"no feature cache in {cache_dir} (build one with FeatureCache(...).build(...))")
             if not m.get("complete"):
                 raise StaleCacheError(f"the feature cache in {cache_dir} is incomplete (an interrupted build); "
                                       "run FeatureCache(...).build(...) again to finish it")
             episodes = [_read_entry(cache_dir, m["episodes"][s], m.get("key_hash")) for s in m["order"]]
         if not episodes:
-            raise ValueError("the feature cache holds no episodes")
+            raise InvalidInputError("the feature cache holds no episodes")
         self._setup(episodes, require_actions)
 
     def _setup(self, episodes: List[Dict[str, torch.Tensor]], require_actions: bool) -> None:
         shapes = {tuple(e["features"].shape[1:]) for e in episodes}
         if len(shapes) > 1:
-            raise ValueError(f"episodes have different feature shapes (V, D): {sorted(shapes)}")
+            raise InvalidInputError(f"episodes have different feature shapes (V, D): {sorted(shapes)}")
         has_a = [("actions" in e) for e in episodes]
         has_p = [("proprio" in e) for e in episodes]
         if require_actions and not all(has_a):
-            raise ValueError(f"{has_a.count(False)} episode(s) have no actions; BC needs them: store them in the "
+            raise InvalidInputError(f"{has_a.count(False)} episode(s) have no actions; BC needs them: store them in the "
                              "npz under 'actions' (or as actions.npy inside an image folder)")
         if any(has_p) and not all(has_p):
-            raise ValueError("some episodes have proprio and some do not; give every episode proprio or none")
+            raise InvalidInputError("some episodes have proprio and some do not; give every episode proprio or none")
         lengths = [int(e["features"].shape[0]) for e in episodes]
         self.episode_lengths: List[int] = lengths
         self.features = torch.cat([e["features"].float() for e in episodes], 0)  # (N, V, D)
