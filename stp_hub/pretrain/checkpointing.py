@@ -32,6 +32,7 @@ import torch
 
 from .._atomic import atomic_path, is_temp_file
 from ..errors import CheckpointError
+from ..safe_load import safe_torch_load
 
 logger = logging.getLogger(__name__)
 
@@ -129,12 +130,8 @@ def load_checkpoint(path: PathLike, map_location: Union[str, torch.device] = "cp
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"no checkpoint at {path}: the path does not exist")
-    try:
-        obj = torch.load(path, map_location=map_location, weights_only=True, mmap=mmap)
-    except Exception as e:  # noqa: BLE001 - every failure here means "this file cannot resume a run"
-        first = str(e).strip().splitlines()[0][:200] if str(e).strip() else type(e).__name__
-        raise CheckpointError(f"{path} cannot be loaded safely ({type(e).__name__}: {first}); it is corrupt, "
-                              "truncated, or not a stp-pretrain checkpoint") from None
+    # the one safe loader: a refused pickle is an UnsafeCheckpointError naming its global
+    obj = safe_torch_load(path, mmap=mmap, map_location=map_location, what="stp-pretrain checkpoint")
     if not isinstance(obj, dict):
         raise CheckpointError(f"{path} holds a {type(obj).__name__}, not a checkpoint dict")
     return obj

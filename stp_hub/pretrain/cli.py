@@ -18,7 +18,7 @@ import sys
 from typing import Any, Dict, List, Optional, Sequence
 
 from .._atomic import atomic_write_bytes
-from ..cli import checked_out_path
+from ..cli import OneLineParser, checked_out_path, describe_error
 
 PROG = "stp-pretrain"
 
@@ -206,7 +206,7 @@ def cmd_visualize(args: argparse.Namespace) -> int:
 
 # ---------------------------------------------------------------------------- parser and main
 def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog=PROG, description="STP (post-)pre-training for stp_hub encoders.")
+    parser = OneLineParser(prog=PROG, description="STP (post-)pre-training for stp_hub encoders.")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     _add_train(sub)
@@ -272,8 +272,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         if os.environ.get("STP_HUB_DEBUG"):
             raise
         code = 2 if args.command != "train" else 1  # export/visualize fail on their inputs, before any work
-        print(f"{PROG}: error: {_one_line(e)}", file=sys.stderr)
+        print(f"{PROG}: error: {describe_error(e)}", file=sys.stderr)
         return code
+    except Exception as e:  # noqa: BLE001 -- still one line: a bug, and it says so
+        if os.environ.get("STP_HUB_DEBUG"):
+            raise
+        print(f"{PROG}: error: unexpected {type(e).__name__}: {describe_error(e)} (this is a bug in stp_hub; please "
+              "report it; STP_HUB_DEBUG=1 shows the traceback)", file=sys.stderr)
+        return 1
 
 
 def _one_line(e: Any) -> str:

@@ -134,9 +134,10 @@ class PairDataset(Dataset):
             raise DatasetUnreadableError(f"the dataset at {self.location} holds no clips.")
         lens = self.lengths()
         if not any(lens):
+            first = getattr(self, "_first_error", None)
+            why = f" (the first: {first})" if first else "; see the warnings above for each file's error"
             raise DatasetUnreadableError(
-                f"none of the {len(lens)} clips of the dataset at {self.location} can be read; "
-                "see the warnings above for each file's error."
+                f"none of the {len(lens)} clips of the dataset at {self.location} can be read{why}."
             )
         check_clip_lengths([x for x in lens if x], self.sampling, where=f"the dataset at {self.location}")
 
@@ -146,6 +147,8 @@ class PairDataset(Dataset):
         if name not in self._warned:
             self._warned.add(name)
             logger.warning("skipping unreadable %s: %s: %s", name, type(exc).__name__, exc)
+            if getattr(self, "_first_error", None) is None:  # named in validate()'s error
+                self._first_error = f"{name}: {type(exc).__name__}: {' '.join(str(exc).split())[:200]}"
 
     def _load(self, i: int, rng: np.random.Generator) -> Tuple[np.ndarray, Tuple[int, int]]:
         length = int(self.clip_length(i))

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any, Dict, List, Mapping, Optional, Tuple, Union
 
 from .._atomic import atomic_write_bytes, remove_stale_temp_files
+from ..checkpoints import check_finite
 from ..errors import STPHubError
 from . import checkpointing as ckio
 from .config import ConfigError, TrainConfig, resolve_arch
@@ -49,6 +50,10 @@ def load_run_checkpoint(resume: Union[str, "os.PathLike[str]"], *, mmap: bool = 
     if not ckio.is_run_checkpoint(obj):
         raise ConfigError(f"{path} is not a stp-pretrain checkpoint (no resume state); to start from its weights "
                           "set init=PATH instead of resume", ("init", "resume"))
+    try:  # a diverged run's weights would resume into NaN losses
+        check_finite(obj["model"], path)
+    except STPHubError as e:
+        raise ConfigError(f"{e} Resume from an earlier checkpoint-N.pth of the run instead.", ("resume",)) from None
     return path, obj
 
 

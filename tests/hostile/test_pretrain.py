@@ -33,7 +33,7 @@ def run_dir(tmp_path_factory, demos):
     from stp_hub.pretrain import train
 
     out = tmp_path_factory.mktemp("run") / "run"
-    train(_cfg(demos, out, max_steps=4))
+    train(_cfg(demos, out, max_steps=4, epochs=50))
     return out
 
 
@@ -140,7 +140,7 @@ def test_resume_from_a_damaged_last_checkpoint(how, run_dir, tmp_path):
         assert isinstance(e.value, STPHubError) and "last.pth" in str(e.value), e.value
         return
     summary = train(config_for_resume(d, max_steps=6))
-    assert summary["start_step"] in (2, 4) and summary["steps"] == 6
+    assert summary["start_step"] == 4 and summary["steps"] == 6  # from checkpoint-4, not from scratch
 
 
 @outcome("stp-pretrain train --resume FILE with a truncated file: one line naming it")
