@@ -1,26 +1,20 @@
-"""Write a small, memorisable LeRobotDataset with PushT's feature names (run in the LeRobot venv).
+"""Write the example's small, memorisable LeRobotDataset (run in the LeRobot venv).
 
-``python make_dataset.py ROOT REPO_ID {image,video} [--episodes N] [--frames T] [--size S]``
+``python make_dataset.py ROOT REPO_ID {image,video}``
 
-Each frame shows a bright square on a dark field; the state is its position in [-1, 1] and the
-action is the next position, so a policy that reads the image (or the state) can memorise it.
-The names match gym-pusht's (``observation.image`` 96x96, ``observation.state`` 2-D,
-``action`` 2-D), so ``lerobot-eval --env.type=pusht`` can run the trained policy.
+The dataset is ``examples/lerobot/train_act_stp.py``'s (one builder for both): a square moving
+along a curve, state = its position, action = the next position, with gym-pusht's feature names
+(``observation.image`` 96x96, ``observation.state`` 2-D, ``action`` 2-D), so ``lerobot-eval
+--env.type=pusht`` can run a policy trained on it.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib.util
+from pathlib import Path
 
-import numpy as np
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-
-
-def square(pos: np.ndarray, size: int) -> np.ndarray:
-    img = np.full((size, size, 3), 20, np.uint8)
-    c = ((pos + 1) / 2 * (size - 16)).astype(int)
-    img[c[1]:c[1] + 16, c[0]:c[0] + 16] = (230, 200, 40)
-    return img
+EXAMPLE = Path(__file__).resolve().parents[3] / "examples" / "lerobot" / "train_act_stp.py"
 
 
 def main() -> None:
@@ -28,28 +22,12 @@ def main() -> None:
     ap.add_argument("root")
     ap.add_argument("repo_id")
     ap.add_argument("storage", choices=["image", "video"])
-    ap.add_argument("--episodes", type=int, default=2)
-    ap.add_argument("--frames", type=int, default=24)
-    ap.add_argument("--size", type=int, default=96)
     a = ap.parse_args()
-    features = {
-        "observation.image": {"dtype": a.storage, "shape": (a.size, a.size, 3), "names": ["height", "width", "channels"]},
-        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
-        "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
-    }
-    ds = LeRobotDataset.create(repo_id=a.repo_id, root=a.root, fps=10, features=features,
-                               use_videos=a.storage == "video")
-    for ep in range(a.episodes):
-        t = np.linspace(0, 2 * np.pi, a.frames + 1)
-        path = np.stack([np.cos(t + ep), np.sin(2 * t + ep) * 0.8], 1).astype(np.float32) * 0.9
-        for i in range(a.frames):
-            ds.add_frame({"observation.image": square(path[i], a.size), "observation.state": path[i],
-                          "action": path[i + 1], "task": "follow the square"})
-        ds.save_episode()
-    ds.finalize()
-    reopened = LeRobotDataset(a.repo_id, root=a.root)
-    print(f"dataset {a.repo_id} at {a.root}: {reopened.num_episodes} episodes, {reopened.num_frames} frames, "
-          f"{a.storage} storage")
+    spec = importlib.util.spec_from_file_location("train_act_stp", EXAMPLE)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    ds = example.make_dataset(Path(a.root), a.repo_id, video=a.storage == "video")
+    print(f"dataset {a.repo_id} at {a.root}: {ds.num_episodes} episodes, {ds.num_frames} frames, {a.storage} storage")
 
 
 if __name__ == "__main__":
