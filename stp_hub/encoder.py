@@ -17,7 +17,15 @@ import torch
 from huggingface_hub import ModelHubMixin
 from torch import nn
 
-from ._runtime import DTypeLike, resolve_dtype, same_device, thread_limit, tracing  # noqa: F401 - re-exported
+from ._runtime import (  # noqa: F401 - re-exported
+    DTypeLike,
+    check_device,
+    resolve_dtype,
+    same_device,
+    thread_limit,
+    tracing,
+)
+from .errors import InvalidInputError, InvalidInputTypeError
 from .inference.compile import InferenceCompiler
 from .inference.extractor import FeatureExtractor
 from .inference.fused import FusedBlocks
@@ -162,26 +170,30 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
     def check_input(self, x: Any) -> torch.Tensor:
         """Validate a normalised batch and cast it to the weights' dtype and device."""
         if not isinstance(x, torch.Tensor):
-            raise TypeError(f"expected a torch.Tensor of shape (N, 3, H, W), got {type(x).__name__}; "
+            raise InvalidInputTypeError(f"expected a torch.Tensor of shape (N, 3, H, W), got {type(x).__name__}; "
                             "use enc.extract(...) for PIL images or numpy arrays")
         if x.ndim != 4:
             hint = " (add a batch dimension with x.unsqueeze(0))" if x.ndim == 3 else ""
-            raise ValueError(f"expected a 4-D batch (N, 3, H, W), got shape {tuple(x.shape)}{hint}")
+            raise InvalidInputError(f"expected a 4-D batch (N, 3, H, W), got shape {tuple(x.shape)}{hint}")
         if x.shape[1] != 3:
             hint = " (channels-last? use x.permute(0, 3, 1, 2))" if x.shape[-1] == 3 else ""
-            raise ValueError(f"expected 3 input channels (RGB) in dim 1, got shape {tuple(x.shape)}{hint}; "
+            raise InvalidInputError(f"expected 3 input channels (RGB) in dim 1, got shape {tuple(x.shape)}{hint}; "
                              "enc.extract(...) converts grayscale/RGBA")
         if not x.is_floating_point():
-            raise ValueError(f"expected a normalised float tensor, got dtype {x.dtype}; "
+            raise InvalidInputError(f"expected a normalised float tensor, got dtype {x.dtype}; "
                              "pass uint8 images to enc.extract(...), which normalises them")
         h, w = x.shape[-2:]
         p = self.patch_size
         if h % p or w % p or h == 0 or w == 0:
-            raise ValueError(f"image size {h}x{w} is not a multiple of the patch size {p}: "
+            raise InvalidInputError(f"image size {h}x{w} is not a multiple of the patch size {p}: "
                              f"resize to e.g. {max(p, round(h / p) * p)}x{max(p, round(w / p) * p)}, "
                              "or use enc.extract(...), which resizes to the data config")
         if x.shape[0] == 0:
-            raise ValueError("empty batch: expected at least one image")
+            raise InvalidInputError("empty batch: expected at least one image")
+        if not tracing() and not bool(torch.isfinite(x).all()):  # as extract refuses them: NaN in, NaN out
+            n = int((~torch.isfinite(x)).sum())
+            raise InvalidInputError(f"the batch holds {n} NaN or infinite value(s); they give NaN features "
+                                    "(enc(x) expects a normalised, finite float batch)")
         return x.to(device=self.device, dtype=self.dtype)
 
     # ------------------------------------------------------------------ forward variants
@@ -236,11 +248,11 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         the GPU until the end, so the CPU prepares batch i+1 while the GPU runs batch i.
         This is :meth:`feature_extractor` ``(images, ...)`` with ``output="cls"``, returned on the CPU.
         """
-        if batch_size is None or batch_size < 1:
-            raise ValueError(f"batch_size must be >= 1, got {batch_size}")
-        if device is not None and not same_device(torch.device(device), self.device):
-            raise ValueError(f"the encoder lives on {self.device}; move it with enc.to({str(device)!r}) "
-                             "before extract(device=...)")
+        if batch_size is None:  # None means "one batch" to FeatureExtractor, but extract documents an int
+            raise InvalidInputTypeError("batch_size must be an integer >= 1, got None")
+        if device is not None and not same_device(_as_device(device), self.device):
+            raise InvalidInputError(f"the encoder lives on {self.device}; move it with enc.to({str(device)!r}) "
+                                    "before extract(device=...)")
         return self.feature_extractor()(images, output="cls", batch_size=batch_size, out_dtype=out_dtype,
                                         out_device="cpu", num_threads=num_threads, progress=progress, grad=False)
 
@@ -314,6 +326,13 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
                 f"patch={a.patch_size}, frozen={self._frozen}")
 
 
+def _as_device(spec: Union[str, torch.device]) -> torch.device:
+    try:
+        return torch.device(spec)
+    except (RuntimeError, ValueError, TypeError):
+        raise InvalidInputError(f"device {spec!r} is not a device; use e.g. 'cpu', 'cuda' or 'cuda:1'") from None
+
+
 def build_encoder(arch: ArchConfig, state_dict: Optional[Mapping[str, torch.Tensor]] = None, *,
                   data_config: Optional[DataConfig] = None, name: Optional[str] = None,
                   device: Union[str, torch.device, None] = None, dtype: DTypeLike = None) -> STPEncoder:
@@ -333,7 +352,7 @@ def build_encoder(arch: ArchConfig, state_dict: Optional[Mapping[str, torch.Tens
             torch_dtype = torch.float32
         enc.freeze()  # assign=True replaced the parameters: re-apply requires_grad=False
     if device is not None or torch_dtype is not None:
-        enc.to(device=device, dtype=torch_dtype)
+        enc.to(device=check_device(device), dtype=torch_dtype)
     return enc
 
 

@@ -16,6 +16,7 @@ from typing import Any, Dict, Optional, Union
 import torch
 
 from . import hub  # noqa: F401 -- ``stp_hub.loader.hub`` stays reachable
+from ._runtime import check_device
 from .encoder import DTypeLike, STPEncoder, build_encoder, resolve_dtype
 from .errors import InvalidInputTypeError, OutputExistsError
 from .registry import ArchConfig, ModelVariant, resolve_source
@@ -58,6 +59,8 @@ def load_stp(name_or_path: Union[PathLike, Source] = "vit-b16", *, pretrained: b
                         cache_dir=cache_dir, local_files_only=local_files_only, repo_id=repo_id, arch=arch,
                         stp_cache_dir=stp_cache_dir, token=token,
                         force_download=force_download).compile_for_inference()
+    check_device(device)  # before any download: no machine has to fetch weights to learn it lacks CUDA
+    resolve_dtype(dtype)
     if not pretrained:
         variant = untrained_variant(name_or_path)
         return build_encoder(variant.arch, data_config=variant.data, name=variant.name, device=device, dtype=dtype)

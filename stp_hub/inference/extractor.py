@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from .._runtime import thread_limit
-from ..transforms import ImageInput, Preprocessor
+from ..transforms import ImageInput, Preprocessor, check_batch_size
 from .fold import FoldedPatchEmbed, can_fold, forward_features_uint8
 
 OUTPUTS = ("cls", "tokens", "feature_map")
@@ -214,9 +214,7 @@ def _check_output(output: str) -> str:
 
 
 def _check_batch_size(batch_size: Optional[int]) -> Optional[int]:
-    if batch_size is not None and (isinstance(batch_size, bool) or int(batch_size) < 1):
-        raise ValueError(f"batch_size must be >= 1 (or None for one batch), got {batch_size}")
-    return None if batch_size is None else int(batch_size)
+    return check_batch_size(batch_size, allow_none=True)  # the one rule: an int >= 1 (None: one batch)
 
 
 __all__ = ["FeatureExtractor", "OUTPUTS"]
