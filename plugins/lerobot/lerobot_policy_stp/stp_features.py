@@ -255,6 +255,21 @@ def _split(keys: Iterable[str], prefixes: Sequence[str]) -> Tuple[List[str], Lis
     return enc, rest
 
 
+def _unshared(sd: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """Contiguous CPU tensors, copying any that share memory with an earlier one (safetensors refuses those)."""
+    out: Dict[str, torch.Tensor] = {}
+    seen: set = set()
+    for k, t in sd.items():
+        t = t.detach().to("cpu").contiguous()
+        ptr = (t.untyped_storage().data_ptr(), t.untyped_storage().nbytes()) if t.numel() else None
+        if ptr is not None and ptr in seen:
+            t = t.clone()
+        elif ptr is not None:
+            seen.add(ptr)
+        out[k] = t
+    return out
+
+
 class STPCheckpointMixin:
     """Save/load of a LeRobot policy whose frozen STP encoder is referenced, not copied.
 
@@ -266,7 +281,9 @@ class STPCheckpointMixin:
     config: Any
 
     def _save_pretrained(self, save_directory: Path, state_dict: Optional[Dict[str, torch.Tensor]] = None) -> None:
-        from huggingface_hub import save_torch_state_dict
+        from safetensors.torch import save_file
+
+        from stp_hub._atomic import atomic_path
 
         self.config._save_pretrained(save_directory)
         model = self.module if hasattr(self, "module") else self  # type: ignore[attr-defined]
@@ -276,10 +293,10 @@ class STPCheckpointMixin:
             enc_keys, _ = _split(sd, encoder_prefixes(model))
             for k in enc_keys:
                 del sd[k]
-        total = sum(t.numel() * t.element_size() for t in sd.values())
         meta = {"format": "pt", ENCODER_META: "stored" if stored else "referenced",
                 "stp_model": str(self.config.stp_model), "stp_sha256": str(self.config.stp_sha256 or "")}
-        save_torch_state_dict(sd, str(save_directory), max_shard_size=max(total, 1), metadata=meta)
+        with atomic_path(Path(save_directory) / "model.safetensors") as tmp:  # a killed save leaves the old file
+            save_file(_unshared(sd), str(tmp), metadata=meta)
 
     @classmethod
     def _load_as_safetensor(cls, model: Any, model_file: str, map_location: str, strict: bool) -> Any:
