@@ -21,6 +21,8 @@ from tests.hostile._kit import case, outcome, tiny_sd
 from tests.kit.hubserver import FakeHub, HubFile
 from tests.kit.published import TINY, write_encoder_pth
 
+#: Each case starts a Python subprocess (~3 s on 2 cores), some wait for a timeout.
+pytestmark = pytest.mark.slow
 REPO = "yangjiange/STP"
 OWN = "someone/stp-tiny"
 
@@ -154,7 +156,6 @@ def test_closed_port(tmp_path):
     _assert_offline_paragraph(out, 30)
 
 
-@pytest.mark.slow
 @outcome("black-holed hub (accepts, never answers), default timeouts: the offline paragraph in <= 30 s")
 def test_black_hole_with_default_timeouts(tmp_path):
     hole = BlackHole()
