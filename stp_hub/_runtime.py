@@ -23,7 +23,7 @@ from typing import (
 
 import torch
 
-from .errors import DeviceUnavailableError, InvalidInputError
+from .errors import DeviceUnavailableError, InvalidInputError, InvalidInputTypeError
 
 DTypeLike = Union[str, torch.dtype, None]
 
@@ -73,6 +73,7 @@ def thread_limit(num_threads: Optional[int]) -> Iterator[None]:
     behind their back (a control loop may pin the encoder to fewer cores than the machine has).
     Inter-op threads can only be set once per process, so they are left to the application.
     """
+    num_threads = positive_int(num_threads, "num_threads", allow_none=True)
     if num_threads is None:
         yield
         return
@@ -172,3 +173,26 @@ def check_device(spec: Union[str, torch.device, None]) -> Optional[torch.device]
     elif dev.type != "cpu":
         raise DeviceUnavailableError(f"device {str(spec)!r}: stp_hub runs on cpu, cuda or mps, not {dev.type}")
     return dev
+
+
+def positive_int(value: Any, name: str, *, allow_none: bool = False) -> Optional[int]:
+    """The one rule for counts (batch sizes, threads): an integer >= 1; numpy integers too.
+
+    A bool, a float (even 2.0), a string or None (unless ``allow_none``) is refused: each is a
+    mistake somewhere upstream, and reading it as a count would hide it.
+    """
+    import operator
+
+    if value is None and allow_none:
+        return None
+    if isinstance(value, (bool, float)) or not hasattr(value, "__index__"):
+        raise InvalidInputTypeError(f"{name} must be an integer >= 1{' or None' if allow_none else ''}, "
+                                    f"got {value!r} ({type(value).__name__})")
+    n = operator.index(value)
+    if n < 1:
+        raise InvalidInputError(f"{name} must be >= 1, got {n}")
+    return n
+
+
+#: Floating dtypes images, batches and features may have (float8 has no kernels for the checks).
+FLOAT_DTYPES = (torch.float16, torch.bfloat16, torch.float32, torch.float64)

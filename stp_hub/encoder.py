@@ -18,6 +18,7 @@ from huggingface_hub import ModelHubMixin
 from torch import nn
 
 from ._runtime import (  # noqa: F401 - re-exported
+    FLOAT_DTYPES,
     DTypeLike,
     check_device,
     resolve_dtype,
@@ -179,7 +180,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
             hint = " (channels-last? use x.permute(0, 3, 1, 2))" if x.shape[-1] == 3 else ""
             raise InvalidInputError(f"expected 3 input channels (RGB) in dim 1, got shape {tuple(x.shape)}{hint}; "
                              "enc.extract(...) converts grayscale/RGBA")
-        if not x.is_floating_point():
+        if x.dtype not in FLOAT_DTYPES:
             raise InvalidInputError(f"expected a normalised float tensor, got dtype {x.dtype}; "
                              "pass uint8 images to enc.extract(...), which normalises them")
         h, w = x.shape[-2:]

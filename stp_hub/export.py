@@ -24,6 +24,7 @@ import torch
 from torch import nn
 
 from ._atomic import atomic_path
+from ._runtime import positive_int
 from .errors import InvalidInputError, InvalidInputTypeError, OutputExistsError, STPHubError
 
 if TYPE_CHECKING:  # imported at run time by _as_encoder only, so importing this module stays light
@@ -101,8 +102,7 @@ def export_onnx(enc_or_source: Any, path: PathLike, *, dynamic_batch: bool = Fal
     if target.exists() and not overwrite:
         raise OutputExistsError(f"{target} already exists; pass overwrite=True (--force on the command line) "
                               "to replace it")
-    if batch_size < 1:
-        raise InvalidInputError(f"batch_size must be >= 1, got {batch_size}")
+    batch_size = positive_int(batch_size, "batch_size")
     if opset < 18:
         raise InvalidInputError(f"opset {opset} is too old for the torch.export-based exporter: use 18 or newer")
     enc = _as_encoder(enc_or_source, **load_kwargs)

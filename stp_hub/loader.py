@@ -89,6 +89,9 @@ def convert(src: Union[PathLike, Source], dst_dir: PathLike, *, arch: Optional[A
             overwrite: bool = False, **load_kwargs: Any) -> Path:
     """Turn any published file (or registry name) into stp_hub's format in ``dst_dir``."""
     dst = Path(dst_dir)
+    if dst.exists() and not dst.is_dir():
+        raise OutputExistsError(f"{dst} exists and is not a folder; convert writes a folder (config.json + "
+                                "model.safetensors): choose another path")
     if dst.exists() and any(dst.iterdir()) and not overwrite:
         raise OutputExistsError(f"{dst} exists and is not empty; choose another folder or pass overwrite=True "
                               "(--force on the command line)")

@@ -56,8 +56,18 @@ def stat_key(path: Path) -> str:
 
 
 def full_verification() -> bool:
-    """``STP_HUB_VERIFY=full``: re-hash cached files (and re-scan cached weights) on every read."""
-    return os.environ.get(ENV_VERIFY, "").strip().lower() == "full"
+    """``STP_HUB_VERIFY=full``: re-hash cached files (and re-scan cached weights) on every read.
+
+    ``stat`` (or unset) is the default; any other value is an error rather than a silent
+    fall-back to less verification than was asked for.
+    """
+    level = os.environ.get(ENV_VERIFY, "").strip().lower()
+    if level not in ("", "stat", "full"):
+        from .errors import InvalidInputError
+
+        raise InvalidInputError(f"{ENV_VERIFY}={os.environ[ENV_VERIFY]!r} is not a verification level: use 'stat' "
+                                "(the default: re-hash cached files whose stat changed) or 'full' (re-hash every time)")
+    return level == "full"
 
 
 def file_record(path: Path) -> Dict[str, Any]:
@@ -121,6 +131,7 @@ class ContentStore:
         if record is None:
             return None
         path = d / name
+        full_verification()  # a mistyped STP_HUB_VERIFY is an error, not a reason to evict the entry
         try:
             if verify_file(path, record):
                 self._write_manifest(d, entry)

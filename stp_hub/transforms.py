@@ -16,6 +16,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ._runtime import FLOAT_DTYPES, positive_int
 from .errors import InvalidInputError, InvalidInputTypeError
 from .io.images import ImageReadError, open_image, to_rgb
 from .registry import DataConfig
@@ -58,7 +59,9 @@ def _array_to_tensor(x: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
             # np.asarray(pil_image) is read-only; torch warns on wrapping it, so copy those
             return torch.from_numpy(x if x.flags.c_contiguous and x.flags.writeable else x.copy(order="C"))
         raise _dtype_error(x.dtype)
-    if x.dtype == torch.uint8 or x.is_floating_point():
+    if x.device.type == "meta":
+        raise InvalidInputError("a meta tensor holds no pixels: pass a tensor on the CPU or a GPU")
+    if x.dtype == torch.uint8 or x.dtype in FLOAT_DTYPES:
         return x.detach()
     raise _dtype_error(x.dtype)
 
@@ -129,17 +132,7 @@ def _parse_array(images: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
 
 def check_batch_size(value: Any, name: str = "batch_size", *, allow_none: bool = False) -> Optional[int]:
     """A batch size is a positive integer (numpy integers too); bools, floats and strings are refused."""
-    import operator
-
-    if value is None and allow_none:
-        return None
-    if isinstance(value, bool) or isinstance(value, float) or not hasattr(value, "__index__"):
-        raise InvalidInputTypeError(f"{name} must be an integer >= 1{' or None' if allow_none else ''}, "
-                                    f"got {value!r} ({type(value).__name__})")
-    n = operator.index(value)
-    if n < 1:
-        raise InvalidInputError(f"{name} must be >= 1, got {n}")
-    return n
+    return positive_int(value, name, allow_none=allow_none)
 
 
 class Preprocessor:

@@ -40,11 +40,12 @@ import torch
 from torch import nn
 
 from .._atomic import atomic_write_bytes, remove_stale_temp_files
+from .._runtime import positive_int
 from ..errors import InvalidInputError, MissingFileError
 from ..io.episodes import EPISODE_SUFFIXES, FOLDER_ARRAYS, Episode, read_episode
 from ..io.images import IMAGE_EXTENSIONS, image_files, natural_key
 from ..registry import DataConfig
-from ..store import file_record, sha256_file, verify_file
+from ..store import file_record, full_verification, sha256_file, verify_file
 from .feature_dataset import (
     MANIFEST_NAME,
     DemoFeatureDataset,
@@ -168,8 +169,7 @@ class FeatureCache:
             raise InvalidInputError(f"weights_identity must be 'auto' or 'hash', got {weights_identity!r}")
         if inputs not in ("stat", "content"):
             raise InvalidInputError(f"inputs must be 'stat' or 'content', got {inputs!r}")
-        if batch_size < 1:
-            raise InvalidInputError(f"batch_size must be >= 1, got {batch_size}")
+        batch_size = positive_int(batch_size, "batch_size")
         if isinstance(image_keys, str) or not image_keys:
             raise InvalidInputError(f"image_keys must be a non-empty sequence of names, got {image_keys!r}")
         self.encoder = encoder
@@ -275,6 +275,7 @@ class FeatureCache:
         record = entry.get("record")
         if not isinstance(record, dict):
             return None  # written before files were recorded; its own tensors_sha256 is checked on read
+        full_verification()  # a mistyped STP_HUB_VERIFY is an error, not a damaged entry
         try:
             verify_file(path, record)  # size always; sha256 when its stat changed
         except (OSError, ValueError) as e:

@@ -13,7 +13,8 @@ from typing import Any, Iterable, List, Optional, Union
 import torch
 from torch import nn
 
-from .._runtime import thread_limit
+from .._runtime import FLOAT_DTYPES, thread_limit
+from ..errors import InvalidInputError
 from ..transforms import ImageInput, Preprocessor, check_batch_size
 from .fold import FoldedPatchEmbed, can_fold, forward_features_uint8
 
@@ -62,7 +63,7 @@ class FeatureExtractor:
         self.output = _check_output(output)
         self.batch_size = _check_batch_size(batch_size)
         self.num_threads = num_threads
-        self.out_dtype = out_dtype
+        self.out_dtype = _check_out_dtype(out_dtype)
         self.out_device = None if out_device is None else torch.device(out_device)
         self.normalised = bool(normalised)
         #: The folded patch-embed conv, rebuilt when the conv's weights or the data config change.
@@ -123,7 +124,7 @@ class FeatureExtractor:
         output = self.output if output is None else _check_output(output)
         bs = self.batch_size if batch_size is _KEEP else _check_batch_size(batch_size)
         threads = self.num_threads if num_threads is _KEEP else num_threads
-        odtype = self.out_dtype if out_dtype is _KEEP else out_dtype
+        odtype = self.out_dtype if out_dtype is _KEEP else _check_out_dtype(out_dtype)
         odevice = self.out_device if out_device is _KEEP else (None if out_device is None
                                                                 else torch.device(out_device))
         if output != "cls" and not hasattr(self.model, "forward_tokens"):
@@ -211,6 +212,13 @@ def _check_output(output: str) -> str:
     if output not in OUTPUTS:
         raise ValueError(f"output must be one of {OUTPUTS}, got {output!r}")
     return output
+
+
+def _check_out_dtype(dtype: Optional[torch.dtype]) -> Optional[torch.dtype]:
+    """Features are floats: an integer or bool ``out_dtype`` would truncate them with no error."""
+    if dtype is not None and dtype not in FLOAT_DTYPES:
+        raise InvalidInputError(f"out_dtype must be a floating dtype (float32, bfloat16, float16, float64), got {dtype}")
+    return dtype
 
 
 def _check_batch_size(batch_size: Optional[int]) -> Optional[int]:

@@ -207,3 +207,38 @@ def test_any_array_is_features_or_a_library_error(tiny_enc, x):
     assert f.ndim == 2 and f.shape[1] == tiny_enc.embed_dim and torch.isfinite(f).all()
     n = 1 if x.ndim <= 3 else x.shape[0]
     assert f.shape[0] == n
+
+
+KWARGS = [
+    case("num_threads_bool", dict(num_threads=True), TypeError, expect="InvalidInputTypeError: num_threads is a count, not a bool"),
+    case("num_threads_float", dict(num_threads=1.5), TypeError, expect="InvalidInputTypeError: num_threads must be an integer"),
+    case("num_threads_zero", dict(num_threads=0), ValueError, expect="InvalidInputError: num_threads >= 1"),
+    case("out_dtype_int", dict(out_dtype=torch.int64), ValueError, expect="InvalidInputError: integer features would be truncated"),
+    case("out_dtype_bool", dict(out_dtype=torch.bool), ValueError, expect="InvalidInputError: out_dtype must be floating"),
+    case("device_banana", dict(device="banana"), ValueError, expect="InvalidInputError naming the device"),
+]
+
+
+@pytest.mark.parametrize("kwargs,builtin", KWARGS)
+def test_extract_options_refused(kwargs, builtin, tiny_enc):
+    with pytest.raises(builtin) as e:
+        tiny_enc.extract(U8, **kwargs)
+    assert_library_error(e, builtin, [next(iter(kwargs))] if "device" not in kwargs else ["banana"])
+
+
+ODD_TENSORS = [
+    case("float8_extract", lambda enc: enc.extract(_chw(U8)[None].float().div(255).to(torch.float8_e4m3fn)), ValueError,
+         expect="InvalidInputError naming float8 (no kernels), not NotImplementedError"),
+    case("float8_forward", lambda enc: enc(torch.zeros(1, 3, 224, 224).to(torch.float8_e4m3fn)), ValueError,
+         expect="InvalidInputError naming float8"),
+    case("meta_tensor", lambda enc: enc.extract(torch.zeros(1, 3, 8, 8, device="meta")), ValueError,
+         expect="InvalidInputError: a meta tensor holds no pixels"),
+    case("generator", lambda enc: enc.extract(x for x in [U8]), TypeError, expect="InvalidInputTypeError naming generator"),
+]
+
+
+@pytest.mark.parametrize("call,builtin", ODD_TENSORS)
+def test_odd_tensors_refused(call, builtin, tiny_enc):
+    with pytest.raises(builtin) as e, torch.no_grad():
+        call(tiny_enc)
+    assert_library_error(e, builtin)

@@ -283,3 +283,30 @@ def test_bad_episode_is_a_clear_error_naming_it(kind, tmp_path, tiny_enc):
     with pytest.raises(ValueError) as e:
         _feature_cache(tiny_enc, tmp_path / "fc").build([*eps, bad], progress=False)
     assert_library_error(e, ValueError, [bad.name])
+
+
+@outcome("STP_HUB_VERIFY typo: InvalidInputError naming the levels; the valid cached entry is kept")
+def test_verify_level_typo_is_an_error_and_evicts_nothing(pth, tmp_path, monkeypatch):
+    cache = tmp_path / "cache"
+    want = _cls(_load(pth, cache))
+    (conv,) = _converted(cache)
+    monkeypatch.setenv("STP_HUB_VERIFY", "fulll")
+    with pytest.raises(ValueError) as e:
+        _load(pth, cache)
+    assert_library_error(e, ValueError, ["STP_HUB_VERIFY", "full", "stat"])
+    monkeypatch.delenv("STP_HUB_VERIFY")
+    assert conv.is_file()
+    torch.testing.assert_close(_cls(_load(pth, cache)), want, rtol=0, atol=0)
+
+
+@outcome("FeatureCache(batch_size=True): InvalidInputTypeError")
+def test_feature_cache_bool_batch_size(tmp_path, tiny_enc):
+    with pytest.raises(TypeError) as e:
+        _feature_cache_kw(tiny_enc, tmp_path / "fc", batch_size=True)
+    assert_library_error(e, TypeError, ["batch_size"])
+
+
+def _feature_cache_kw(enc, d, **kw):
+    from stp_hub.adapters import FeatureCache
+
+    return FeatureCache(enc, d, **kw)

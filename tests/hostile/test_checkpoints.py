@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.hostile._kit import TINY_ARCH_KW, assert_library_error, case, tiny_arch, tiny_sd
+from tests.hostile._kit import TINY_ARCH_KW, assert_library_error, case, outcome, tiny_arch, tiny_sd
 from tests.kit.published import (
     TINY,
     random_state_dict,
@@ -363,3 +363,15 @@ def test_folder_without_weights_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError) as e:
         _load(d)
     assert_library_error(e, ValueError, ["model.safetensors"])
+
+
+@outcome("convert onto an existing file: OutputExistsError (a FileExistsError), the file untouched")
+def test_convert_onto_a_file(tmp_path, tiny_model_dir):
+    from stp_hub import convert
+
+    f = tmp_path / "taken"
+    f.write_text("mine")
+    with pytest.raises(FileExistsError) as e:
+        convert(tiny_model_dir, f)
+    assert_library_error(e, FileExistsError, ["taken"])
+    assert f.read_text() == "mine"
