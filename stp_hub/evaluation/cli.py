@@ -12,11 +12,13 @@ import sys
 from pathlib import Path
 from typing import List, Optional, Sequence
 
+from ..cli import OneLineParser, run_main
+
 PROG = "stp-eval"
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog=PROG, description="Evaluate frozen encoders with the paper's BC protocol "
+    ap = OneLineParser(prog=PROG, description="Evaluate frozen encoders with the paper's BC protocol "
                                  "(CortexBench) on MuJoCo 3 simulators.")
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run (or resume) the protocol for one suite and task")
@@ -116,15 +118,10 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     args: List[str] = list(sys.argv[1:] if argv is None else argv)
     a = _parser().parse_args(args)
-    try:
-        return {"run": _run, "report": _report, "presets": _presets}[a.command](a)
-    except (STPHubError, FileNotFoundError) as e:
-        msg = " ".join(str(e).split()) or type(e).__name__
-        print(f"{PROG}: error: {msg}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{PROG}: interrupted; run the same command again to resume", file=sys.stderr)
-        return 130
+    command = {"run": _run, "report": _report, "presets": _presets}[a.command]
+    # every failure is one line (stp_hub.cli.run_main): STPHubErrors exit 2, other errors 1
+    return run_main(PROG, command, a, interrupted="interrupted; run the same command again to resume",
+                    handled=(STPHubError, FileNotFoundError), handled_code=2)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -78,6 +78,8 @@ def run_cli(prog: str, argv: Sequence[str], capsys) -> Tuple[int, str, str]:
     """Run a CLI's ``main`` in-process (argparse's SystemExit included); return (rc, out, err)."""
     if prog == "stp-hub":
         from stp_hub.cli import main
+    elif prog == "stp-eval":
+        from stp_hub.evaluation.cli import main
     else:
         from stp_hub.pretrain.cli import main
     capsys.readouterr()

@@ -133,6 +133,24 @@ def test_pretrain_cli_errors_are_one_line(argv, needles, tmp_path, capsys):
     assert_one_line_error(rc, err, "stp-pretrain", needles)
 
 
+EVAL_ERRORS = [
+    case("no_command", [], ["COMMAND", "required"], expect="stp-eval: one line (argparse), no usage block"),
+    case("unknown_suite", ["run", "--suite", "pong", "--task", "x", "--model", "vit-b16", "--out", "OUT"], ["pong"],
+         expect="stp-eval: one line naming the suite"),
+    case("bad_int", ["run", "--suite", "metaworld", "--task", "x", "--model", "m", "--out", "OUT", "--epochs", "ten"],
+         ["--epochs"], expect="stp-eval: one line naming the option"),
+    case("report_missing", ["report", "/nonexistent/run"], ["/nonexistent/run"],
+         expect="stp-eval: one line naming the missing run"),
+]
+
+
+@pytest.mark.parametrize("argv,needles", EVAL_ERRORS)
+def test_eval_cli_errors_are_one_line(argv, needles, tmp_path, capsys):
+    argv = [a.replace("OUT", str(tmp_path / "out")) for a in argv]
+    rc, _, err = run_cli("stp-eval", argv, capsys)
+    assert_one_line_error(rc, err, "stp-eval", needles)
+
+
 @outcome("one line; the existing file is untouched")
 def test_existing_output_is_never_overwritten_without_force(tmp_path, tiny_model_dir, capsys):
     imgs = _images(tmp_path / "imgs", 2)
