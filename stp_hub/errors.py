@@ -77,3 +77,7 @@ class OutputExistsError(STPHubError, FileExistsError):
 
 class MissingFileError(STPHubError, FileNotFoundError):
     """A file or folder stp_hub was asked to read that does not exist."""
+
+
+class OutputWriteError(STPHubError, OSError):
+    """Writing an output failed part-way (a full disk, a quota, a file-size limit); nothing was replaced."""

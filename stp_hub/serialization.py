@@ -17,7 +17,7 @@ from typing import Any, Dict, Mapping, Optional, Protocol, Union
 import torch
 
 from ._atomic import atomic_path, atomic_write_bytes
-from .errors import InvalidInputError, OutputExistsError
+from .errors import InvalidInputError, OutputExistsError, OutputWriteError
 from .registry import ArchConfig, DataConfig, is_registered, variant_for_arch
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -45,10 +45,14 @@ class EncoderLike(Protocol):
 
 def save_safetensors_atomic(sd: Mapping[str, torch.Tensor], path: Path,
                             metadata: Optional[Mapping[str, str]] = None) -> None:
+    from safetensors import SafetensorError
     from safetensors.torch import save_file
 
-    with atomic_path(path) as tmp:
-        save_file({k: v.detach().contiguous() for k, v in sd.items()}, str(tmp), metadata=dict(metadata or {}))
+    try:
+        with atomic_path(path) as tmp:
+            save_file({k: v.detach().contiguous() for k, v in sd.items()}, str(tmp), metadata=dict(metadata or {}))
+    except SafetensorError as e:  # its I/O failures (a full disk) are not OSErrors: say what happened
+        raise OutputWriteError(f"cannot write {path}: {' '.join(str(e).split())[:300]}; nothing was replaced") from None
 
 
 def safetensors_metadata(arch: ArchConfig, data_config: DataConfig, **extra: Any) -> Dict[str, str]:

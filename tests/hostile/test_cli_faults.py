@@ -246,11 +246,15 @@ def _limit_file_size(nbytes):
     return set_limit
 
 
-@pytest.mark.parametrize("existing", [case("fresh", False, expect="full disk: one line, no output, no temp file"),
-                                      case("over_old_pair", True, expect="full disk with --force: the old pair is intact")])
-def test_full_disk(existing, tmp_path, tiny_model_dir):
+@pytest.mark.parametrize("existing,suffix", [
+    case("fresh", False, ".npy", expect="full disk: one line, no output, no temp file"),
+    case("over_old_pair", True, ".npy", expect="full disk with --force: the old pair is intact"),
+    case("safetensors", False, ".safetensors", expect="full disk, .safetensors: one line (no raw SafetensorError)"),
+    case("pt", False, ".pt", expect="full disk, .pt: one line, no output"),
+])
+def test_full_disk(existing, suffix, tmp_path, tiny_model_dir):
     imgs = _images(tmp_path / "imgs", 3)
-    out = tmp_path / "o.npy"
+    out = tmp_path / f"o{suffix}"
     args = _extract(tiny_model_dir, str(imgs), "--out", str(out), "--quiet")
     old = None
     if existing:
@@ -259,7 +263,8 @@ def test_full_disk(existing, tmp_path, tiny_model_dir):
         old = (out.read_bytes(), _sidecar(out).read_bytes())
         args.append("--force")
     proc = run_cli_subprocess("stp-hub", args, env=_env(tmp_path), preexec_fn=_limit_file_size(400))
-    assert_one_line_error(proc.returncode, proc.stderr, "stp-hub", ["o.npy"])
+    assert_one_line_error(proc.returncode, proc.stderr, "stp-hub", [out.name])
+    assert "bug" not in proc.stderr, proc.stderr
     if existing:
         assert (out.read_bytes(), _sidecar(out).read_bytes()) == old
     else:
