@@ -32,12 +32,19 @@ def _policy(stp_dtype: str, state_dim: int = 14):
     from lerobot_policy_stp import ACTSTPConfig
     from lerobot_policy_stp.modeling_act_stp import ACTSTPPolicy
 
-    cams = {f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224))
-            for c in ("left", "right")}
-    cfg = ACTSTPConfig(input_features={**cams, "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,))},
-                       output_features={"action": PolicyFeature(FeatureType.ACTION, (state_dim,))},
-                       stp_model="vit-b16", stp_pretrained=False, stp_dtype=stp_dtype, device="cpu",
-                       push_to_hub=False)
+    cams = {
+        f"observation.images.{c}": PolicyFeature(type=FeatureType.VISUAL, shape=(3, 224, 224))
+        for c in ("left", "right")
+    }
+    cfg = ACTSTPConfig(
+        input_features={**cams, "observation.state": PolicyFeature(FeatureType.STATE, (state_dim,))},
+        output_features={"action": PolicyFeature(FeatureType.ACTION, (state_dim,))},
+        stp_model="vit-b16",
+        stp_pretrained=False,
+        stp_dtype=stp_dtype,
+        device="cpu",
+        push_to_hub=False,
+    )
     return ACTSTPPolicy(cfg)
 
 
@@ -68,6 +75,7 @@ def _encoder_only(policy) -> Callable[[Dict[str, torch.Tensor]], Any]:
         with torch.no_grad():
             for k in policy.config.image_features:
                 run(batch[k])
+
     call.how = how  # type: ignore[attr-defined]
     return call
 
@@ -80,6 +88,7 @@ def _train_step(policy, opt) -> Callable[[Dict[str, torch.Tensor]], float]:
         loss.backward()
         opt.step()
         return float(loss.detach())
+
     return step
 
 
@@ -126,22 +135,38 @@ def measure(stp_dtype: str, batch: int, repeats: int) -> Dict[str, Any]:
     unchanged = all(torch.equal(before[k], v) for k, v in enc.state_dict().items())
     s, b, e = statistics.median(steps), statistics.median(in_step), statistics.median(encs)
     tokens = sum(1 for _ in policy.config.image_features) * (224 // 16 // policy.config.pool) ** 2
-    return {"stp_dtype": stp_dtype, "encoder_dtype": str(enc.dtype), "baseline": bare.how,  # type: ignore[attr-defined]
-            "step_s": steps, "stp_in_step_s": in_step, "encoder_s": encs, "step_median_s": s,
-            "stp_in_step_median_s": b, "encoder_median_s": e, "overhead": b / e - 1, "act_rest_s": s - b,
-            "paired_overhead": statistics.median(x / y - 1 for x, y in zip(in_step, encs)), "image_tokens": tokens, "encoder_unchanged": unchanged,
-            "trainable_params": sum(p.numel() for p in policy.parameters() if p.requires_grad)}
+    return {
+        "stp_dtype": stp_dtype,
+        "encoder_dtype": str(enc.dtype),
+        "baseline": bare.how,  # type: ignore[attr-defined]
+        "step_s": steps,
+        "stp_in_step_s": in_step,
+        "encoder_s": encs,
+        "step_median_s": s,
+        "stp_in_step_median_s": b,
+        "encoder_median_s": e,
+        "overhead": b / e - 1,
+        "act_rest_s": s - b,
+        "paired_overhead": statistics.median(x / y - 1 for x, y in zip(in_step, encs)),
+        "image_tokens": tokens,
+        "encoder_unchanged": unchanged,
+        "trainable_params": sum(p.numel() for p in policy.parameters() if p.requires_grad),
+    }
 
 
 def report(out: Dict[str, Any]) -> str:
-    lines = [f"bench_lerobot: ACT training step (batch {out['batch']}, two 224x224 cameras, CPU, "
-             f"{out['threads']} threads) vs the bare STP ViT-B forward on the same images"]
+    lines = [
+        f"bench_lerobot: ACT training step (batch {out['batch']}, two 224x224 cameras, CPU, "
+        f"{out['threads']} threads) vs the bare STP ViT-B forward on the same images"
+    ]
     for r in out["runs"]:
-        lines.append(f"  stp_dtype={r['stp_dtype']:8s} ({r['encoder_dtype']}): step {r['step_median_s']:.3f} s, of which "
-                     f"act_stp's STP feature maps {r['stp_in_step_median_s']:.3f} s and ACT's own layers + backward + "
-                     f"AdamW {r['act_rest_s']:.3f} s; bare encoder {r['encoder_median_s']:.3f} s ({r['baseline']}); "
-                     f"adapter overhead {100 * r['overhead']:+.1f}% (paired {100 * r['paired_overhead']:+.1f}%); "
-                     f"{r['image_tokens']} image tokens; encoder unchanged: {r['encoder_unchanged']}")
+        lines.append(
+            f"  stp_dtype={r['stp_dtype']:8s} ({r['encoder_dtype']}): step {r['step_median_s']:.3f} s, of which "
+            f"act_stp's STP feature maps {r['stp_in_step_median_s']:.3f} s and ACT's own layers + backward + "
+            f"AdamW {r['act_rest_s']:.3f} s; bare encoder {r['encoder_median_s']:.3f} s ({r['baseline']}); "
+            f"adapter overhead {100 * r['overhead']:+.1f}% (paired {100 * r['paired_overhead']:+.1f}%); "
+            f"{r['image_tokens']} image tokens; encoder unchanged: {r['encoder_unchanged']}"
+        )
     lines.append(_common.goals_line(out["goals"]))
     return "\n".join(lines)
 
@@ -157,12 +182,21 @@ def main(argv: List[str] | None = None) -> int:
 
     runs = [measure(d, a.batch, a.repeats) for d in a.dtypes.split(",")]
     out: Dict[str, Any] = {
-        "batch": a.batch, "threads": torch.get_num_threads(), "torch": torch.__version__,
-        "python": platform.python_version(), "amx": cpu_has_amx(), "load_average": _common.load_average(),
+        "batch": a.batch,
+        "threads": torch.get_num_threads(),
+        "torch": torch.__version__,
+        "python": platform.python_version(),
+        "amx": cpu_has_amx(),
+        "load_average": _common.load_average(),
         "runs": runs,
-        "goals": {f"overhead[{r['stp_dtype']}]": (_common.at_most(round(r["overhead"], 4), 0.10) if i == 0
-                                                  else _common.informational(round(r["overhead"], 4)))
-                  for i, r in enumerate(runs)},
+        "goals": {
+            f"overhead[{r['stp_dtype']}]": (
+                _common.at_most(round(r["overhead"], 4), 0.10)
+                if i == 0
+                else _common.informational(round(r["overhead"], 4))
+            )
+            for i, r in enumerate(runs)
+        },
     }
     return _common.finish(out, report, a.json)
 

@@ -30,8 +30,11 @@ def make_dataset(root: Path, repo_id: str, episodes: int = 2, frames: int = 24, 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     features = {
-        "observation.image": {"dtype": "video" if video else "image", "shape": (96, 96, 3),
-                              "names": ["height", "width", "channels"]},
+        "observation.image": {
+            "dtype": "video" if video else "image",
+            "shape": (96, 96, 3),
+            "names": ["height", "width", "channels"],
+        },
         "observation.state": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
         "action": {"dtype": "float32", "shape": (2,), "names": ["x", "y"]},
     }
@@ -42,9 +45,15 @@ def make_dataset(root: Path, repo_id: str, episodes: int = 2, frames: int = 24, 
         for i in range(frames):
             img = np.full((96, 96, 3), 20, np.uint8)
             x, y = ((path[i] + 1) / 2 * 80).astype(int)
-            img[y:y + 16, x:x + 16] = (230, 200, 40)
-            ds.add_frame({"observation.image": img, "observation.state": path[i], "action": path[i + 1],
-                          "task": "follow the square"})
+            img[y : y + 16, x : x + 16] = (230, 200, 40)
+            ds.add_frame(
+                {
+                    "observation.image": img,
+                    "observation.state": path[i],
+                    "action": path[i + 1],
+                    "task": "follow the square",
+                }
+            )
         ds.save_episode()
     ds.finalize()
     return LeRobotDataset(repo_id, root=root)
@@ -63,19 +72,47 @@ def main() -> None:
         make_dataset(root, repo_id)
 
     train_dir = a.out / "train"
-    subprocess.run([str(bin_dir / "lerobot-train"), "--policy.type=act_stp", f"--policy.stp_model={a.stp_model}",
-                    f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", "--policy.push_to_hub=false",
-                    "--policy.device=cpu", "--policy.use_vae=false", "--policy.chunk_size=10",
-                    "--policy.n_action_steps=10", "--policy.dim_model=128", "--policy.dim_feedforward=256",
-                    "--policy.optimizer_lr=1e-3", f"--steps={a.steps}", "--batch_size=8", "--num_workers=0",
-                    f"--save_freq={a.steps}", f"--log_freq={max(1, a.steps // 5)}", f"--output_dir={train_dir}",
-                    "--resume=false"], check=True)
+    subprocess.run(
+        [
+            str(bin_dir / "lerobot-train"),
+            "--policy.type=act_stp",
+            f"--policy.stp_model={a.stp_model}",
+            f"--dataset.repo_id={repo_id}",
+            f"--dataset.root={root}",
+            "--policy.push_to_hub=false",
+            "--policy.device=cpu",
+            "--policy.use_vae=false",
+            "--policy.chunk_size=10",
+            "--policy.n_action_steps=10",
+            "--policy.dim_model=128",
+            "--policy.dim_feedforward=256",
+            "--policy.optimizer_lr=1e-3",
+            f"--steps={a.steps}",
+            "--batch_size=8",
+            "--num_workers=0",
+            f"--save_freq={a.steps}",
+            f"--log_freq={max(1, a.steps // 5)}",
+            f"--output_dir={train_dir}",
+            "--resume=false",
+        ],
+        check=True,
+    )
     policy_dir = train_dir / "checkpoints" / f"{a.steps:06d}" / "pretrained_model"
 
     eval_dir = a.out / "eval"
-    subprocess.run([str(bin_dir / "lerobot-eval"), f"--policy.path={policy_dir}", "--env.type=pusht",
-                    f"--env.episode_length={a.eval_steps}", "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu",
-                    f"--output_dir={eval_dir}"], check=True)
+    subprocess.run(
+        [
+            str(bin_dir / "lerobot-eval"),
+            f"--policy.path={policy_dir}",
+            "--env.type=pusht",
+            f"--env.episode_length={a.eval_steps}",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--policy.device=cpu",
+            f"--output_dir={eval_dir}",
+        ],
+        check=True,
+    )
     overall = json.loads((eval_dir / "eval_info.json").read_text())["overall"]
 
     # the same folder through Python: reload and act on the dataset's own frames
@@ -95,9 +132,14 @@ def main() -> None:
             action = post(policy.select_action(pre(obs)))[0]
         errors.append(float((action - frame["action"]).abs().mean()))
     saved = (policy_dir / "model.safetensors").stat().st_size
-    summary = {"policy": str(policy_dir), "model_safetensors_bytes": saved, "stp_sha256": policy.config.stp_sha256,
-               "pusht_avg_sum_reward": overall["avg_sum_reward"], "pusht_episodes": overall["n_episodes"],
-               "dataset_l1_error_20_steps": sum(errors) / len(errors)}
+    summary = {
+        "policy": str(policy_dir),
+        "model_safetensors_bytes": saved,
+        "stp_sha256": policy.config.stp_sha256,
+        "pusht_avg_sum_reward": overall["avg_sum_reward"],
+        "pusht_episodes": overall["n_episodes"],
+        "dataset_l1_error_20_steps": sum(errors) / len(errors),
+    }
     (a.out / "summary.json").write_text(json.dumps(summary, indent=1))
     print(json.dumps(summary, indent=1))
 

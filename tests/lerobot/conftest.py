@@ -28,22 +28,29 @@ class LeRobotVenv:
         self.bin = root / "bin"
         self.env: Dict[str, str] = {
             **os.environ,
-            "HF_HUB_OFFLINE": "1", "HF_DATASETS_OFFLINE": "1", "WANDB_MODE": "disabled",
-            "HF_HOME": str(home / "hf"), "HF_LEROBOT_HOME": str(home / "lerobot"),
-            "STP_HUB_CACHE": str(home / "stp_cache"), "SDL_VIDEODRIVER": "dummy",
-            "PYTHONWARNINGS": "ignore::DeprecationWarning", "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "2"),
+            "HF_HUB_OFFLINE": "1",
+            "HF_DATASETS_OFFLINE": "1",
+            "WANDB_MODE": "disabled",
+            "HF_HOME": str(home / "hf"),
+            "HF_LEROBOT_HOME": str(home / "lerobot"),
+            "STP_HUB_CACHE": str(home / "stp_cache"),
+            "SDL_VIDEODRIVER": "dummy",
+            "PYTHONWARNINGS": "ignore::DeprecationWarning",
+            "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "2"),
         }
         self.env.pop("PYTHONPATH", None)
 
-    def run(self, args: Sequence[str], *, timeout: float = 300, cwd: Path | None = None,
-            check: bool = True) -> subprocess.CompletedProcess:
+    def run(
+        self, args: Sequence[str], *, timeout: float = 300, cwd: Path | None = None, check: bool = True
+    ) -> subprocess.CompletedProcess:
         exe, *rest = list(args)
         cmd = [str(self.bin / exe), *map(str, rest)]
-        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=self.env,
-                              cwd=str(cwd or REPO))
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=self.env, cwd=str(cwd or REPO))
         if check and proc.returncode != 0:
-            raise AssertionError(f"{' '.join(cmd)} exited {proc.returncode}\n--- stdout (tail)\n{proc.stdout[-4000:]}"
-                                 f"\n--- stderr (tail)\n{proc.stderr[-6000:]}")
+            raise AssertionError(
+                f"{' '.join(cmd)} exited {proc.returncode}\n--- stdout (tail)\n{proc.stdout[-4000:]}"
+                f"\n--- stderr (tail)\n{proc.stderr[-6000:]}"
+            )
         return proc
 
     def script(self, name: str, *args: object, timeout: float = 300) -> subprocess.CompletedProcess:
@@ -55,8 +62,9 @@ def find_venv() -> Path | None:
     py = root / "bin" / "python"
     if not py.exists():
         return None
-    ok = subprocess.run([str(py), "-c", "import lerobot, lerobot_policy_stp, stp_hub"], capture_output=True,
-                        timeout=120)
+    ok = subprocess.run(
+        [str(py), "-c", "import lerobot, lerobot_policy_stp, stp_hub"], capture_output=True, timeout=120
+    )
     return root if ok.returncode == 0 else None
 
 
@@ -65,8 +73,10 @@ def lerobot_venv(tmp_path_factory) -> LeRobotVenv:
     root = find_venv()
     if root is None:
         where = os.environ.get("STP_LEROBOT_VENV") or DEFAULT_VENV
-        msg = (f"no LeRobot venv with lerobot + lerobot_policy_stp at {where}: build it with `{SETUP}` "
-               "(or point STP_LEROBOT_VENV at one)")
+        msg = (
+            f"no LeRobot venv with lerobot + lerobot_policy_stp at {where}: build it with `{SETUP}` "
+            "(or point STP_LEROBOT_VENV at one)"
+        )
         if os.environ.get("CI", "").lower() == "true":
             pytest.fail(msg + " -- CI=true, so a missing venv is a failure", pytrace=False)
         pytest.skip(msg)

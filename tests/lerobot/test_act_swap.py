@@ -25,8 +25,11 @@ def tiny_encoder(tmp_path_factory):
 
 def _act(*shapes):
     feats = {f"observation.images.cam{i}": SimpleNamespace(shape=s) for i, s in enumerate(shapes)}
-    return SimpleNamespace(backbone=nn.Identity(), encoder_img_feat_input_proj=nn.Conv2d(512, 32, 1),
-                           config=SimpleNamespace(image_features=feats))
+    return SimpleNamespace(
+        backbone=nn.Identity(),
+        encoder_img_feat_input_proj=nn.Conv2d(512, 32, 1),
+        config=SimpleNamespace(image_features=feats),
+    )
 
 
 def test_swap_refuses_a_camera_that_is_not_a_patch_multiple(tiny_encoder):

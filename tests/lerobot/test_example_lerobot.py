@@ -21,8 +21,21 @@ def test_example_trains_and_evaluates(lerobot_venv, tmp_path):
     enc = stp_hub.load_stp(write_encoder_pth(tmp_path / "tiny.pth", random_state_dict("encoder", seed=6, **TINY)))
     folder = stp_hub.save_pretrained(enc, tmp_path / "stp_tiny")
     out = tmp_path / "run"
-    lerobot_venv.run(["python", REPO / "examples" / "lerobot" / "train_act_stp.py", "--out", out,
-                      "--stp-model", folder, "--steps", "10", "--eval-steps", "10"], timeout=600)
+    lerobot_venv.run(
+        [
+            "python",
+            REPO / "examples" / "lerobot" / "train_act_stp.py",
+            "--out",
+            out,
+            "--stp-model",
+            folder,
+            "--steps",
+            "10",
+            "--eval-steps",
+            "10",
+        ],
+        timeout=600,
+    )
     summary = json.loads((out / "summary.json").read_text())
     assert summary["pusht_episodes"] == 1 and math.isfinite(summary["pusht_avg_sum_reward"])
     assert math.isfinite(summary["dataset_l1_error_20_steps"])

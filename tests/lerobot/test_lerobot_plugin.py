@@ -26,12 +26,25 @@ from .conftest import losses
 pytestmark = pytest.mark.slow
 
 STEPS = 30
-ACT_SMALL = ["--policy.dim_model=64", "--policy.dim_feedforward=128", "--policy.n_heads=4",
-             "--policy.n_encoder_layers=2", "--policy.chunk_size=10", "--policy.n_action_steps=10",
-             "--policy.use_vae=false", "--policy.optimizer_lr=1e-3"]
-DIFFUSION_SMALL = ["--policy.down_dims=[32,64]", "--policy.horizon=8", "--policy.n_action_steps=4",
-                   "--policy.num_inference_steps=5", "--policy.diffusion_step_embed_dim=32",
-                   "--policy.spatial_softmax_num_keypoints=8", "--policy.optimizer_lr=1e-3"]
+ACT_SMALL = [
+    "--policy.dim_model=64",
+    "--policy.dim_feedforward=128",
+    "--policy.n_heads=4",
+    "--policy.n_encoder_layers=2",
+    "--policy.chunk_size=10",
+    "--policy.n_action_steps=10",
+    "--policy.use_vae=false",
+    "--policy.optimizer_lr=1e-3",
+]
+DIFFUSION_SMALL = [
+    "--policy.down_dims=[32,64]",
+    "--policy.horizon=8",
+    "--policy.n_action_steps=4",
+    "--policy.num_inference_steps=5",
+    "--policy.diffusion_step_embed_dim=32",
+    "--policy.spatial_softmax_num_keypoints=8",
+    "--policy.optimizer_lr=1e-3",
+]
 
 
 def _tiny_encoder(folder: Path, seed: int) -> Path:
@@ -56,11 +69,26 @@ def toy(lerobot_venv, tmp_path_factory):
 def _train(venv, toy, name: str, policy_type: str, storage: str, steps: int, extra) -> SimpleNamespace:
     ds = getattr(toy, storage)
     out = toy.work / f"train_{name}"
-    proc = venv.run(["lerobot-train", f"--policy.type={policy_type}", f"--policy.stp_model={toy.encoder}",
-                     f"--dataset.repo_id={ds.repo_id}", f"--dataset.root={ds.root}", "--policy.device=cpu",
-                     "--policy.push_to_hub=false", f"--steps={steps}", "--batch_size=8", "--log_freq=1",
-                     f"--save_freq={steps}", f"--output_dir={out}", "--num_workers=0", "--seed=1", *extra],
-                    timeout=600)
+    proc = venv.run(
+        [
+            "lerobot-train",
+            f"--policy.type={policy_type}",
+            f"--policy.stp_model={toy.encoder}",
+            f"--dataset.repo_id={ds.repo_id}",
+            f"--dataset.root={ds.root}",
+            "--policy.device=cpu",
+            "--policy.push_to_hub=false",
+            f"--steps={steps}",
+            "--batch_size=8",
+            "--log_freq=1",
+            f"--save_freq={steps}",
+            f"--output_dir={out}",
+            "--num_workers=0",
+            "--seed=1",
+            *extra,
+        ],
+        timeout=600,
+    )
     pretrained = out / "checkpoints" / f"{steps:06d}" / "pretrained_model"
     (out / "train.log").write_text(proc.stdout + proc.stderr)
     return SimpleNamespace(dir=pretrained, losses=losses(proc.stdout + proc.stderr), ds=ds, log=proc.stderr)
@@ -73,14 +101,28 @@ def act(lerobot_venv, toy):
 
 @pytest.fixture(scope="module")
 def diffusion(lerobot_venv, toy):
-    return _train(lerobot_venv, toy, "diffusion", "diffusion_stp", "video", STEPS,
-                  [*DIFFUSION_SMALL, "--policy.save_frozen_encoder=true"])
+    return _train(
+        lerobot_venv,
+        toy,
+        "diffusion",
+        "diffusion_stp",
+        "video",
+        STEPS,
+        [*DIFFUSION_SMALL, "--policy.save_frozen_encoder=true"],
+    )
 
 
 @pytest.fixture(scope="module")
 def act_trainable(lerobot_venv, toy):
-    return _train(lerobot_venv, toy, "act_trainable", "act_stp", "video", 3,
-                  [*ACT_SMALL, "--policy.trainable=true", "--policy.optimizer_lr_backbone=1e-3"])
+    return _train(
+        lerobot_venv,
+        toy,
+        "act_trainable",
+        "act_stp",
+        "video",
+        3,
+        [*ACT_SMALL, "--policy.trainable=true", "--policy.optimizer_lr_backbone=1e-3"],
+    )
 
 
 def _check(venv, toy, run, *extra) -> dict:
@@ -141,8 +183,10 @@ def test_frozen_checkpoint_holds_no_encoder(lerobot_venv, toy, act, act_trainabl
     # for ViT-B the same rule leaves out 4 bytes x the published encoder layout's elements
     vitb_mb = 4 * count_params(layout_shapes("encoder")) / 1e6
     assert 330 < vitb_mb < 350, vitb_mb
-    print(f"\nfrozen checkpoint: {r['file_bytes']} B; with the encoder: {r['stored_file_bytes']} B "
-          f"(tiny encoder {r['stored_encoder_bytes']} B); ViT-B encoder left out: {vitb_mb:.1f} MB")
+    print(
+        f"\nfrozen checkpoint: {r['file_bytes']} B; with the encoder: {r['stored_file_bytes']} B "
+        f"(tiny encoder {r['stored_encoder_bytes']} B); ViT-B encoder left out: {vitb_mb:.1f} MB"
+    )
 
 
 def test_trainable_encoder_is_saved_and_reloads(lerobot_venv, toy, act_trainable):
@@ -156,9 +200,19 @@ def test_trainable_encoder_is_saved_and_reloads(lerobot_venv, toy, act_trainable
 def test_lerobot_eval_on_pusht(lerobot_venv, toy, act):
     """gym-pusht installs from pip and renders headless (pygame, SDL dummy driver)."""
     out = toy.work / "eval_act"
-    lerobot_venv.run(["lerobot-eval", f"--policy.path={act.dir}", "--env.type=pusht", "--env.episode_length=15",
-                      "--eval.n_episodes=1", "--eval.batch_size=1", "--policy.device=cpu", f"--output_dir={out}"],
-                     timeout=300)
+    lerobot_venv.run(
+        [
+            "lerobot-eval",
+            f"--policy.path={act.dir}",
+            "--env.type=pusht",
+            "--env.episode_length=15",
+            "--eval.n_episodes=1",
+            "--eval.batch_size=1",
+            "--policy.device=cpu",
+            f"--output_dir={out}",
+        ],
+        timeout=300,
+    )
     info = json.loads((out / "eval_info.json").read_text())
     overall = info.get("overall") or info.get("aggregated") or info
     assert overall["n_episodes"] == 1
@@ -192,6 +246,8 @@ def test_errors_and_normalisation(lerobot_venv, toy, act):
     # the dataset's own camera stats are far from ImageNet's; STP still gets exactly its data config
     assert abs(n["dataset_camera_mean"][0] - 0.485) > 0.1
     assert n["processor_leaves_image"]
-    assert n["recorded_mean"] == pytest.approx(n["encoder_mean"]) and n["recorded_std"] == pytest.approx(n["encoder_std"])
+    assert n["recorded_mean"] == pytest.approx(n["encoder_mean"]) and n["recorded_std"] == pytest.approx(
+        n["encoder_std"]
+    )
     tol = 0.0 if n["encoder_dtype"] == "torch.float32" else 1e-2 * n["reference_scale"]
     assert n["max_abs_diff_vs_reference"] <= tol, n

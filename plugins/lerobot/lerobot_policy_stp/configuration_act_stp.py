@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import Dict
+from typing import Any, Dict
 
 from lerobot.configs import PreTrainedConfig
 from lerobot.configs.types import NormalizationMode
@@ -16,11 +16,14 @@ __all__ = ["ACTSTPConfig"]
 
 def _identity_visual() -> Dict[str, NormalizationMode]:
     # Cameras stay in [0, 1]: STP normalises them with its own data config (see STPOptions).
-    return {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MEAN_STD,
-            "ACTION": NormalizationMode.MEAN_STD}
+    return {
+        "VISUAL": NormalizationMode.IDENTITY,
+        "STATE": NormalizationMode.MEAN_STD,
+        "ACTION": NormalizationMode.MEAN_STD,
+    }
 
 
-def post_init_without_resnet_check(cfg, parent: type) -> None:
+def post_init_without_resnet_check(cfg: Any, parent: Any) -> None:
     """Run ``parent.__post_init__`` (device, AMP and its own checks) minus "backbone must be a ResNet"."""
     name, cfg.vision_backbone = cfg.vision_backbone, "resnet18"
     try:

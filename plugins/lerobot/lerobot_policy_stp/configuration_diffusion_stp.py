@@ -17,8 +17,11 @@ __all__ = ["DiffusionSTPConfig"]
 
 def _identity_visual() -> Dict[str, NormalizationMode]:
     # Cameras stay in [0, 1]: STP normalises them with its own data config (see STPOptions).
-    return {"VISUAL": NormalizationMode.IDENTITY, "STATE": NormalizationMode.MIN_MAX,
-            "ACTION": NormalizationMode.MIN_MAX}
+    return {
+        "VISUAL": NormalizationMode.IDENTITY,
+        "STATE": NormalizationMode.MIN_MAX,
+        "ACTION": NormalizationMode.MIN_MAX,
+    }
 
 
 @PreTrainedConfig.register_subclass("diffusion_stp")

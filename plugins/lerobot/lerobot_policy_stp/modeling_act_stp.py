@@ -45,8 +45,7 @@ class ACTSTPPolicy(STPCheckpointMixin, ACTPolicy):
         config.validate_features()
         self.config = config
         encoder = load_policy_encoder(config)
-        check_cameras({k: tuple(ft.shape[1:]) for k, ft in config.image_features.items()}, encoder.patch_size,
-                      config)
+        check_cameras({k: tuple(ft.shape[1:]) for k, ft in config.image_features.items()}, encoder.patch_size, config)
         self.model = build_act(config, STPFeatureMaps(encoder, config, config.device))
         if config.temporal_ensemble_coeff is not None:
             self.temporal_ensembler = ACTTemporalEnsembler(config.temporal_ensemble_coeff, config.chunk_size)

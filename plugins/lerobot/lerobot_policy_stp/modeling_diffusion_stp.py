@@ -32,9 +32,9 @@ __all__ = ["DiffusionSTPPolicy", "DiffusionSTPModel", "STPKeypointHead"]
 def stp_input_size(config: DiffusionSTPConfig, camera_hw: Tuple[int, int]) -> Tuple[int, int]:
     """What reaches STP from a camera: LeRobot's crop, else its resize, else the camera size."""
     if config.crop_shape is not None:
-        return tuple(config.crop_shape)
+        return (int(config.crop_shape[0]), int(config.crop_shape[1]))
     if config.resize_shape is not None:
-        return tuple(config.resize_shape)
+        return (int(config.resize_shape[0]), int(config.resize_shape[1]))
     return camera_hw
 
 
@@ -52,8 +52,9 @@ class STPKeypointHead(nn.Module):
         self.do_crop = config.crop_shape is not None
         if self.do_crop:
             self.center_crop = torchvision.transforms.CenterCrop(config.crop_shape)
-            self.maybe_random_crop = (torchvision.transforms.RandomCrop(config.crop_shape) if config.crop_is_random
-                                      else self.center_crop)
+            self.maybe_random_crop = (
+                torchvision.transforms.RandomCrop(config.crop_shape) if config.crop_is_random else self.center_crop
+            )
         num_kp = config.spatial_softmax_num_keypoints
         self.pool = SpatialSoftmax((features.num_channels, *map_hw), num_kp=num_kp)
         self.feature_dim = num_kp * 2
@@ -75,6 +76,7 @@ class DiffusionSTPModel(DiffusionModel):
     def __init__(self, config: DiffusionSTPConfig, features: STPFeatureMaps, map_hw: Tuple[int, int]) -> None:
         nn.Module.__init__(self)  # not DiffusionModel.__init__: it builds one ResNet per camera
         self.config = config
+        self.rgb_encoder: nn.Module
         num_images = len(config.image_features)
         global_cond_dim = config.robot_state_feature.shape[0]
         if num_images:
@@ -91,11 +93,20 @@ class DiffusionSTPModel(DiffusionModel):
         if config.compile_model:
             self.unet = torch.compile(self.unet, mode=config.compile_mode)
         self.noise_scheduler = _make_noise_scheduler(
-            config.noise_scheduler_type, num_train_timesteps=config.num_train_timesteps, beta_start=config.beta_start,
-            beta_end=config.beta_end, beta_schedule=config.beta_schedule, clip_sample=config.clip_sample,
-            clip_sample_range=config.clip_sample_range, prediction_type=config.prediction_type)
-        self.num_inference_steps = (self.noise_scheduler.config.num_train_timesteps
-                                    if config.num_inference_steps is None else config.num_inference_steps)
+            config.noise_scheduler_type,
+            num_train_timesteps=config.num_train_timesteps,
+            beta_start=config.beta_start,
+            beta_end=config.beta_end,
+            beta_schedule=config.beta_schedule,
+            clip_sample=config.clip_sample,
+            clip_sample_range=config.clip_sample_range,
+            prediction_type=config.prediction_type,
+        )
+        self.num_inference_steps = (
+            self.noise_scheduler.config.num_train_timesteps
+            if config.num_inference_steps is None
+            else config.num_inference_steps
+        )
         # registered last: LeRobot takes the sampling dtype from the model's first parameter, and a
         # frozen encoder may be bf16
         self.stp = features
@@ -114,10 +125,16 @@ class DiffusionSTPPolicy(STPCheckpointMixin, DiffusionPolicy):
         self.config = config
         self._queues = None
         encoder = load_policy_encoder(config)
-        field = "crop_shape" if config.crop_shape is not None else (
-            "resize_shape" if config.resize_shape is not None else None)
-        map_hw = check_cameras({k: stp_input_size(config, tuple(ft.shape[1:]))
-                                for k, ft in config.image_features.items()}, encoder.patch_size, config,
-                               size_field=field)
+        field = (
+            "crop_shape"
+            if config.crop_shape is not None
+            else ("resize_shape" if config.resize_shape is not None else None)
+        )
+        map_hw = check_cameras(
+            {k: stp_input_size(config, tuple(ft.shape[1:])) for k, ft in config.image_features.items()},
+            encoder.patch_size,
+            config,
+            size_field=field,
+        )
         self.diffusion = DiffusionSTPModel(config, STPFeatureMaps(encoder, config, config.device), map_hw)
         self.reset()

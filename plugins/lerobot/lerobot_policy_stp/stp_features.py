@@ -27,6 +27,7 @@ from torch import nn
 from stp_hub import STPHubError, load_stp
 from stp_hub.adapters.act import STPBackbone
 from stp_hub.adapters.cache import state_dict_sha256
+from stp_hub.encoder import STPEncoder
 
 log = logging.getLogger(__name__)
 
@@ -104,8 +105,9 @@ def autocast_dtype(stp_dtype: str, trainable: bool, device: str) -> Optional[tor
     if choice in ("bfloat16", "bf16"):
         return torch.bfloat16
     if choice != "auto":
-        raise STPPolicyConfigError(f"stp_dtype must be 'auto', 'float32' or 'bfloat16', got {stp_dtype!r} "
-                                   "(set --policy.stp_dtype)")
+        raise STPPolicyConfigError(
+            f"stp_dtype must be 'auto', 'float32' or 'bfloat16', got {stp_dtype!r} (set --policy.stp_dtype)"
+        )
     if trainable:  # fine-tuning keeps float32 unless asked
         return None
     kind = torch.device(device or "cpu").type
@@ -124,15 +126,17 @@ def check_visual_normalization(config: Any) -> None:
             f"normalization_mapping['VISUAL'] is {name!r}, but STP normalises camera images itself with its own "
             "data config (recorded as stp_image_mean / stp_image_std), so the processor must leave them in [0, 1] "
             "(normalising them with the dataset's camera stats as well would feed STP wrong inputs): set "
-            "normalization_mapping['VISUAL'] to IDENTITY (the act_stp/diffusion_stp default)")
+            "normalization_mapping['VISUAL'] to IDENTITY (the act_stp/diffusion_stp default)"
+        )
 
 
 def _map_cells(size: int, patch: int, pool: int) -> int:
     return math.ceil(size // patch / pool)
 
 
-def check_cameras(cameras: Dict[str, Tuple[int, int]], patch: int, cfg: STPOptions,
-                  size_field: Optional[str] = None) -> Tuple[int, int]:
+def check_cameras(
+    cameras: Dict[str, Tuple[int, int]], patch: int, cfg: STPOptions, size_field: Optional[str] = None
+) -> Tuple[int, int]:
     """Check each camera's STP input size (``name -> (h, w)``); returns the feature-map size.
 
     The error names the config field to set (``resize``) and a value that works; ``size_field`` is
@@ -143,8 +147,10 @@ def check_cameras(cameras: Dict[str, Tuple[int, int]], patch: int, cfg: STPOptio
     if cfg.resize is not None:
         r = tuple(int(s) for s in cfg.resize)
         if len(r) != 2 or any(s <= 0 or s % patch for s in r):
-            raise STPPolicyConfigError(f"resize must be [h, w], both positive multiples of the patch size {patch}; "
-                                       f"got {list(cfg.resize)} (set --policy.resize)")
+            raise STPPolicyConfigError(
+                f"resize must be [h, w], both positive multiples of the patch size {patch}; "
+                f"got {list(cfg.resize)} (set --policy.resize)"
+            )
         sizes = {k: r for k in cameras}
     else:
         sizes = dict(cameras)
@@ -154,15 +160,18 @@ def check_cameras(cameras: Dict[str, Tuple[int, int]], patch: int, cfg: STPOptio
                 other = f"change `{size_field}`" if size_field else "record the camera at such a size"
                 raise STPPolicyConfigError(
                     f"camera {key!r} gives STP {h}x{w} images, not a multiple of the patch size {patch}: set "
-                    f"--policy.resize='{good}' (the config field `resize`), or {other}")
+                    f"--policy.resize='{good}' (the config field `resize`), or {other}"
+                )
     maps = {(_map_cells(h, patch, cfg.pool), _map_cells(w, patch, cfg.pool)) for h, w in sizes.values()}
     if len(maps) != 1:
-        raise STPPolicyConfigError(f"cameras give different STP map sizes {sorted(maps)}; set --policy.resize "
-                                   "so that every camera is resized to one size")
+        raise STPPolicyConfigError(
+            f"cameras give different STP map sizes {sorted(maps)}; set --policy.resize "
+            "so that every camera is resized to one size"
+        )
     return maps.pop()
 
 
-def load_policy_encoder(cfg: STPOptions) -> nn.Module:
+def load_policy_encoder(cfg: STPOptions) -> STPEncoder:
     """The policy's encoder in float32 on the CPU, its hash recorded in ``cfg`` or checked against it.
 
     A local file or folder is recorded as an absolute path, so the saved policy reloads from any
@@ -178,13 +187,16 @@ def load_policy_encoder(cfg: STPOptions) -> nn.Module:
     except STPHubError as e:
         e.add_note(f"(loading the STP encoder of this policy: config field stp_model={cfg.stp_model!r})")
         raise
-    mean = tuple(float(v) for v in enc.data_config.mean)
-    std = tuple(float(v) for v in enc.data_config.std)
+    m, d = [float(v) for v in enc.data_config.mean], [float(v) for v in enc.data_config.std]
+    mean, std = (m[0], m[1], m[2]), (d[0], d[1], d[2])
     for field, want, got in (("stp_image_mean", cfg.stp_image_mean, mean), ("stp_image_std", cfg.stp_image_std, std)):
-        if want is not None and not torch.allclose(torch.tensor(list(want), dtype=torch.float64),
-                                                   torch.tensor(got, dtype=torch.float64), rtol=0, atol=1e-7):
-            raise EncoderMismatchError(f"the encoder at {cfg.stp_model!r} normalises with {field}={list(got)}, but "
-                                       f"this policy recorded {list(want)}: it was trained on another encoder")
+        if want is not None and not torch.allclose(
+            torch.tensor(list(want), dtype=torch.float64), torch.tensor(got, dtype=torch.float64), rtol=0, atol=1e-7
+        ):
+            raise EncoderMismatchError(
+                f"the encoder at {cfg.stp_model!r} normalises with {field}={list(got)}, but "
+                f"this policy recorded {list(want)}: it was trained on another encoder"
+            )
     cfg.stp_image_mean, cfg.stp_image_std = mean, std
     if cfg.encoder_from_source:  # frozen published/saved weights: they must be the recorded ones
         digest = state_dict_sha256(enc)
@@ -195,7 +207,8 @@ def load_policy_encoder(cfg: STPOptions) -> nn.Module:
                 f"the STP encoder at {cfg.stp_model!r} has content hash {digest[:16]}..., but this policy was trained "
                 f"with {cfg.stp_sha256[:16]}... (config field stp_sha256): the weights at that source changed or "
                 "another encoder is there. Point stp_model at the original weights; the policy's heads are "
-                "meaningless on another encoder")
+                "meaningless on another encoder"
+            )
     elif cfg.stp_sha256 is None:
         cfg.stp_sha256 = state_dict_sha256(enc)  # provenance of the initial weights
     if cfg.trainable:
@@ -215,7 +228,7 @@ class STPFeatureMaps(nn.Module):
     handed to the policy's heads is float32.
     """
 
-    def __init__(self, encoder: nn.Module, cfg: STPOptions, device: Optional[str] = None) -> None:
+    def __init__(self, encoder: STPEncoder, cfg: STPOptions, device: Optional[str] = None) -> None:
         super().__init__()
         resize = None if cfg.resize is None else (int(cfg.resize[0]), int(cfg.resize[1]))
         self.trainable = bool(cfg.trainable)
@@ -243,13 +256,12 @@ class STPFeatureMaps(nn.Module):
 
 def encoder_prefixes(policy: nn.Module) -> List[str]:
     """State-dict prefixes of every STP encoder inside ``policy`` (found by type, not by name)."""
-    from stp_hub import STPEncoder
-
     return [f"{name}." for name, m in policy.named_modules() if isinstance(m, STPEncoder)]
 
 
 def _split(keys: Iterable[str], prefixes: Sequence[str]) -> Tuple[List[str], List[str]]:
-    enc, rest = [], []
+    enc: List[str] = []
+    rest: List[str] = []
     for k in keys:
         (enc if any(k.startswith(p) for p in prefixes) else rest).append(k)
     return enc, rest
@@ -286,15 +298,19 @@ class STPCheckpointMixin:
         from stp_hub._atomic import atomic_path
 
         self.config._save_pretrained(save_directory)
-        model = self.module if hasattr(self, "module") else self  # type: ignore[attr-defined]
+        model: Any = getattr(self, "module", self)  # a DDP/FSDP wrapper's module, else the policy
         sd = dict(model.state_dict() if state_dict is None else state_dict)
         stored = self.config.stores_encoder
         if not stored:
             enc_keys, _ = _split(sd, encoder_prefixes(model))
             for k in enc_keys:
                 del sd[k]
-        meta = {"format": "pt", ENCODER_META: "stored" if stored else "referenced",
-                "stp_model": str(self.config.stp_model), "stp_sha256": str(self.config.stp_sha256 or "")}
+        meta = {
+            "format": "pt",
+            ENCODER_META: "stored" if stored else "referenced",
+            "stp_model": str(self.config.stp_model),
+            "stp_sha256": str(self.config.stp_sha256 or ""),
+        }
         with atomic_path(Path(save_directory) / "model.safetensors") as tmp:  # a killed save leaves the old file
             save_file(_unshared(sd), str(tmp), metadata=meta)
 
@@ -315,7 +331,8 @@ class STPCheckpointMixin:
                 f"{model_file} does not fit this {cls.__name__}: missing {missing[:5]}{'...' if len(missing) > 5 else ''}"
                 f", unexpected {unexpected[:5]}{'...' if len(unexpected) > 5 else ''} (encoder "
                 f"{'stored' if stored else 'referenced'} in the file; trainable={model.config.trainable}, "
-                f"stp_pretrained={model.config.stp_pretrained} in config.json)")
+                f"stp_pretrained={model.config.stp_pretrained} in config.json)"
+            )
         device = "cpu" if map_location in (None, "mps") else str(map_location)
         tensors = load_file(model_file, device=device)
         model.load_state_dict(tensors, strict=False)

@@ -33,8 +33,10 @@ def outcome(fn) -> dict:
 
 
 def features(h: int, w: int) -> dict:
-    return {"observation.image": PolicyFeature(type=FeatureType.VISUAL, shape=(3, h, w)),
-            "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(2,))}
+    return {
+        "observation.image": PolicyFeature(type=FeatureType.VISUAL, shape=(3, h, w)),
+        "observation.state": PolicyFeature(type=FeatureType.STATE, shape=(2,)),
+    }
 
 
 def out_features() -> dict:
@@ -51,30 +53,57 @@ def main() -> None:
     work = Path(work)
     cfg0 = PreTrainedConfig.from_pretrained(policy_dir)
     enc_src = cfg0.stp_model
-    small = dict(dim_model=32, dim_feedforward=64, chunk_size=4, n_action_steps=4, n_encoder_layers=1,
-                 device="cpu", stp_model=enc_src, push_to_hub=False)
+    small = dict(
+        dim_model=32,
+        dim_feedforward=64,
+        chunk_size=4,
+        n_action_steps=4,
+        n_encoder_layers=1,
+        device="cpu",
+        stp_model=enc_src,
+        push_to_hub=False,
+    )
     res: dict = {}
 
     def act(h, w, **kw):
-        return ACTSTPPolicy(ACTSTPConfig(input_features=features(h, w), output_features=out_features(), **{**small, **kw}))
+        return ACTSTPPolicy(
+            ACTSTPConfig(input_features=features(h, w), output_features=out_features(), **{**small, **kw})
+        )
 
     res["camera_not_multiple"] = outcome(lambda: act(100, 120))
     res["camera_resize_fixes_it"] = outcome(lambda: act(100, 120, resize=(96, 112)))
     res["bad_resize"] = outcome(lambda: act(96, 96, resize=(90, 96)))
-    dsmall = dict(down_dims=(16, 32), horizon=8, n_action_steps=4, diffusion_step_embed_dim=16,
-                  spatial_softmax_num_keypoints=4, device="cpu", stp_model=enc_src, push_to_hub=False)
-    res["diffusion_crop_not_multiple"] = outcome(lambda: DiffusionSTPPolicy(DiffusionSTPConfig(
-        input_features=features(96, 96), output_features=out_features(), crop_shape=(84, 84), **dsmall)))
+    dsmall = dict(
+        down_dims=(16, 32),
+        horizon=8,
+        n_action_steps=4,
+        diffusion_step_embed_dim=16,
+        spatial_softmax_num_keypoints=4,
+        device="cpu",
+        stp_model=enc_src,
+        push_to_hub=False,
+    )
+    res["diffusion_crop_not_multiple"] = outcome(
+        lambda: DiffusionSTPPolicy(
+            DiffusionSTPConfig(
+                input_features=features(96, 96), output_features=out_features(), crop_shape=(84, 84), **dsmall
+            )
+        )
+    )
     res["bad_dtype"] = outcome(lambda: act(96, 96, stp_dtype="float16"))
 
-    wrong_norm = {"VISUAL": NormalizationMode.MEAN_STD, "STATE": NormalizationMode.MEAN_STD,
-                  "ACTION": NormalizationMode.MEAN_STD}
+    wrong_norm = {
+        "VISUAL": NormalizationMode.MEAN_STD,
+        "STATE": NormalizationMode.MEAN_STD,
+        "ACTION": NormalizationMode.MEAN_STD,
+    }
     res["visual_mean_std_config"] = outcome(lambda: ACTSTPConfig(normalization_mapping=wrong_norm, **small))
 
     def processor_after_edit():  # a config edited after construction is caught by the processor factory
         cfg = ACTSTPConfig(input_features=features(96, 96), output_features=out_features(), **small)
         cfg.normalization_mapping = dict(wrong_norm)
         make_pre_post_processors(cfg, dataset_stats=None)
+
     res["visual_mean_std_processor"] = outcome(processor_after_edit)
 
     # tampered hash: config.json says another content hash than the encoder at stp_model has
@@ -91,6 +120,7 @@ def main() -> None:
         c = PreTrainedConfig.from_pretrained(tampered)
         c.pretrained_path = tampered
         make_policy(c, ds_meta=ds.meta)
+
     res["tampered_hash_make_policy"] = outcome(via_make_policy)
 
     # another encoder at the recorded source: same architecture, other weights
@@ -122,8 +152,10 @@ def main() -> None:
     res["normalisation"] = {
         "dataset_camera_mean": torch.as_tensor(cam_stats["mean"]).flatten().tolist(),
         "processor_leaves_image": bool(torch.equal(x, obs["observation.image"])),
-        "recorded_mean": list(policy.config.stp_image_mean), "recorded_std": list(policy.config.stp_image_std),
-        "encoder_mean": list(dc.mean), "encoder_std": list(dc.std),
+        "recorded_mean": list(policy.config.stp_image_mean),
+        "recorded_std": list(policy.config.stp_image_std),
+        "encoder_mean": list(dc.mean),
+        "encoder_std": list(dc.std),
         "max_abs_diff_vs_reference": float((got - ref.float()).abs().max()),
         "reference_scale": float(ref.float().abs().max()),
         "encoder_dtype": str(features_mod.encoder.dtype),

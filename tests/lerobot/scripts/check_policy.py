@@ -43,6 +43,7 @@ def count_resnets_built() -> list:
     def counting(self, *args, **kwargs):
         built.append(type(self).__name__)
         init(self, *args, **kwargs)
+
     tv.ResNet.__init__ = counting
     return built
 
@@ -101,8 +102,8 @@ def main() -> None:
         "reload_actions_equal": bool(torch.equal(act1, act2)),
         "rollout_steps": len(act1),
         "actions_finite": bool(torch.isfinite(act1).all()),
-        "file_matches_reload": all(torch.equal(saved[k], sd[k]) for k in saved) and set(saved) == (
-            set(sd) if meta.get("stp_encoder") == "stored" else set(sd) - set(enc_keys)),
+        "file_matches_reload": all(torch.equal(saved[k], sd[k]) for k in saved)
+        and set(saved) == (set(sd) if meta.get("stp_encoder") == "stored" else set(sd) - set(enc_keys)),
         "file_encoder_tensors": sorted(k for k in saved if any(k.startswith(p) for p in prefixes)),
         "file_meta": meta,
         "file_bytes": file.stat().st_size,
@@ -125,7 +126,8 @@ def main() -> None:
         out["stored_encoder_bytes"] = sum(t.numel() * t.element_size() for t in stored_enc.values())
         # the frozen encoder after lerobot-train, as that run saved it, against the source before
         out["stored_encoder_equals_source"] = bool(stored_enc) and all(
-            torch.equal(stored_enc[p + k], v) for p in prefixes for k, v in src_sd.items() if p + k in stored_enc)
+            torch.equal(stored_enc[p + k], v) for p in prefixes for k, v in src_sd.items() if p + k in stored_enc
+        )
     Path(a.out).write_text(json.dumps(out, indent=1))
     print(json.dumps({k: v for k, v in out.items() if k != "rollout"}, indent=1))
 
