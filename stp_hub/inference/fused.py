@@ -192,6 +192,8 @@ class FusedBlocks(nn.Sequential):
             return False
         if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self[0].parameters())):
             return False
+        if torch.is_autocast_enabled("cpu"):  # autocast re-types each op; the fused ops take one dtype
+            return False
         # checked on every call, not cached on ids: a block, its children or their mode can change
         # between calls, and a few type checks per block are cheap next to its matmuls
         return all(plain_block(blk) and not _has_hooks(blk.modules()) for blk in self)

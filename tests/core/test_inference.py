@@ -78,6 +78,7 @@ def needs(dtype: torch.dtype) -> None:
 
 
 # ---------------------------------------------------------------------------- fused vs plain
+@pytest.mark.slow
 def test_fp32_fused_matches_plain_blocks():
     needs(torch.float32)
     enc, x = tiny_encoder(), batch(10)  # 10 x 197 rows: more than one row chunk
@@ -100,6 +101,7 @@ def test_bf16_fused_matches_plain_blocks_at_the_stated_tolerance():
 
 
 # ---------------------------------------------------------------------------- switches
+@pytest.mark.slow
 def test_global_switch_turns_the_fused_path_off_and_on():
     needs(torch.float32)
     enc, x = tiny_encoder(), batch(2)
@@ -120,6 +122,7 @@ def test_per_module_switch_leaves_other_models_fused():
     assert run(b, x)[1]
 
 
+@pytest.mark.slow
 def test_env_var_disables_at_import():
     code = "import stp_hub.inference as i; print(i.fused_blocks_enabled())"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
@@ -139,6 +142,22 @@ def test_fused_path_steps_aside_for_autograd_and_hooks():
     with _Ops() as ops:
         enc.forward_tokens(x)
     assert not any("mkldnn._linear_pointwise" in n for n in ops.names)
+
+
+def test_fused_path_steps_aside_under_autocast_without_a_warning():
+    """Autocast re-types each op (fp32 weights, bf16 activations); the fused ops take one dtype, so
+    they step aside instead of failing and switching themselves off for the process."""
+    needs(torch.float32)
+    enc, x = tiny_encoder(), batch(2)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        with torch.inference_mode(), torch.autocast("cpu", dtype=torch.bfloat16), _Ops() as ops:
+            cast = enc.forward_tokens(x).float()
+    assert not any("mkldnn._linear_pointwise" in n for n in ops.names)
+    assert fused_blocks_enabled() and run(enc, x)[1]  # still on for ordinary calls
+    ref = plain(enc, x)
+    cos = torch.nn.functional.cosine_similarity(cast.flatten(1), ref.flatten(1)).min().item()
+    assert cos >= 0.999  # bf16 autocast of a tiny random model, against the fp32 plain blocks
 
 
 # ---------------------------------------------------------------------------- fallback
@@ -167,6 +186,7 @@ class _Op:
         return self._fn(*args, **kwargs)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype,op", [(torch.float32, "_linear_pointwise"), (torch.bfloat16, "_reorder_linear_weight")])
 def test_a_failing_fused_op_warns_once_and_gives_the_plain_result(monkeypatch, dtype, op):
     needs(dtype)
@@ -193,6 +213,7 @@ def test_a_failing_fused_op_warns_once_and_gives_the_plain_result(monkeypatch, d
 
 
 # ---------------------------------------------------------------------------- derived caches
+@pytest.mark.slow
 def test_packed_bf16_weights_follow_in_place_changes():
     needs(torch.bfloat16)
     enc, x = tiny_encoder(dtype="bf16"), batch(2)
