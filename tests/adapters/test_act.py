@@ -40,6 +40,7 @@ def _x(n, h, w, seed=0):
 
 
 # ---------------------------------------------------------------------------- spatial features
+@pytest.mark.slow
 @pytest.mark.parametrize("hw", [(224, 224), (240, 320), (96, 160)])
 def test_feature_map_is_the_patch_tokens(tiny, hw):
     sd, enc = tiny
@@ -56,6 +57,7 @@ def test_feature_map_is_the_patch_tokens(tiny, hw):
     assert torch.allclose(tokens, ref, atol=1e-5)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hw", [(224, 224), (240, 320)])
 def test_forward_intermediates_nchw_and_nlc(tiny, hw):
     sd, enc = tiny
@@ -90,6 +92,7 @@ def test_spatial_inputs_are_checked(tiny):
 
 
 # ---------------------------------------------------------------------------- the backbone
+@pytest.mark.slow
 def test_backbone_interface(tiny):
     _, enc = tiny
     bb = STPBackbone(enc)
@@ -159,6 +162,7 @@ def _batch(b=2, h=96, w=128):
     return {"observation.images": [_x(b, h, w, seed=5), _x(b, h, w, seed=6)]}
 
 
+@pytest.mark.slow
 def test_swap_into_act_stand_in(tiny):
     _, enc = tiny
     act = MiniACT(resnet18(weights=None))

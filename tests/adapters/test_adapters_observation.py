@@ -229,6 +229,7 @@ def test_a_generic_frozen_module_is_kept_in_eval_mode():
     torch.testing.assert_close(oe(x), oe(x))  # dropout off: deterministic
 
 
+@pytest.mark.slow
 def test_adapters_package_is_lazy():
     code = ("import sys, stp_hub.adapters as a; "
             "assert 'gymnasium' not in sys.modules and 'stp_hub.adapters.cache' not in sys.modules; "

@@ -113,6 +113,7 @@ class Plain(Dataset):
         return self.ds[i]
 
 
+@pytest.mark.slow
 def test_train_bc_fits_the_demonstrations(cached):
     enc, cache = cached
     ds = cache.dataset(frames=2)

@@ -23,6 +23,7 @@ def load_example():
     return mod
 
 
+@pytest.mark.slow
 def test_smoke_run_succeeds_above_threshold(tmp_path):
     env = {**os.environ, "STP_HUB_CACHE": str(tmp_path / "stp_cache"), "OMP_NUM_THREADS": "1",
            "PYTHONPATH": os.pathsep.join(filter(None, [str(EXAMPLE.parents[1]), os.environ.get("PYTHONPATH")]))}

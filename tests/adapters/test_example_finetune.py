@@ -7,11 +7,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 REPO = Path(__file__).resolve().parents[2]
 
 
+@pytest.mark.slow
 def test_smoke_run_learns_saves_and_reloads(tmp_path):
     out = tmp_path / "run"
     r = subprocess.run([sys.executable, str(REPO / "examples" / "finetune_encoder.py"), "--smoke", "--quiet",

@@ -90,6 +90,7 @@ def by_backbone(enc, imgs: np.ndarray) -> torch.Tensor:
     return fmap.flatten(2).transpose(1, 2)  # (N, L, D) patch tokens
 
 
+@pytest.mark.slow
 @pytest.mark.filterwarnings("ignore:.*float images.*:DeprecationWarning")  # float episodes: still read
 @pytest.mark.parametrize("as_float", [False, True], ids=["uint8", "float"])
 def test_five_callers_agree_with_each_other_and_the_reference(enc, frames, tmp_path, as_float):

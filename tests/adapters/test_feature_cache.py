@@ -385,6 +385,7 @@ FeatureCache(enc, sys.argv[2], batch_size=1, progress=False).build(sys.argv[1])
 """
 
 
+@pytest.mark.slow
 def test_a_killed_build_resumes(tmp_path):
     import signal
     import subprocess

@@ -104,6 +104,7 @@ def test_param_groups_refuse_a_frozen_encoder(enc_file):
 
 
 # ---------------------------------------------------------------------------- memory and precision
+@pytest.mark.slow
 def test_grad_checkpointing_recomputes_blocks_and_keeps_gradients(enc_file):
     plain = load_stp(enc_file).unfreeze().train()
     ckpt = copy.deepcopy(plain)
@@ -119,6 +120,7 @@ def test_grad_checkpointing_recomputes_blocks_and_keeps_gradients(enc_file):
         assert torch.allclose(a.grad, b.grad, atol=1e-6, rtol=1e-5), n
 
 
+@pytest.mark.slow
 def test_bf16_autocast_and_bf16_weights(enc_file, tmp_path):
     enc = load_stp(enc_file).unfreeze().train()
     x = _x(2)
@@ -147,6 +149,7 @@ def test_bf16_autocast_and_bf16_weights(enc_file, tmp_path):
     assert all(torch.equal(back.state_dict()[k], v.float()) for k, v in after.items())
 
 
+@pytest.mark.slow
 def test_set_drop_path_is_linear_and_only_acts_in_train_mode(enc_file):
     enc = set_drop_path(load_stp(enc_file), 0.2)
     # linspace(0, 0.2, depth=2): the first block keeps every path, the last drops at 0.2
@@ -166,6 +169,7 @@ def test_set_drop_path_is_linear_and_only_acts_in_train_mode(enc_file):
 
 
 # ---------------------------------------------------------------------------- hub mixin
+@pytest.mark.slow
 def test_save_pretrained_and_reload_bit_identical(enc_file, tmp_path, tiny_variant):
     enc = _fine_tune(load_stp(enc_file))
     assert isinstance(enc, ModelHubMixin)
@@ -202,6 +206,7 @@ def test_from_pretrained_is_strict(enc_file, tmp_path):
     assert all(torch.equal(a, b) for a, b in zip(forced.state_dict().values(), load_stp(good).state_dict().values()))
 
 
+@pytest.mark.slow
 def test_push_to_hub_uploads_the_save_pretrained_folder(enc_file, tmp_path, monkeypatch, tiny_variant):
     """The loopback hub only serves downloads (no create-repo/preupload/commit API), so the two
     network calls of ``push_to_hub`` are intercepted; ``save_pretrained`` runs for real."""

@@ -109,6 +109,7 @@ def test_configuration_errors(enc):
         STPVectorObservation(PointReachEnv(), enc, **KW)
 
 
+@pytest.mark.slow
 def test_missing_gymnasium_gives_the_install_hint():
     code = ("import sys; sys.modules['gymnasium'] = None\n"
             "try:\n    from stp_hub.adapters import STPObservation\n"

@@ -51,6 +51,7 @@ def test_frozen_and_eval_unlike_vc1(tiny):
     assert not model.training and parent[1].training
 
 
+@pytest.mark.slow
 def test_transform_on_pil_and_tensors_matches_extract(tiny, picture):
     sd, path = tiny
     model, _, transform, _ = load_model(str(path))
@@ -85,6 +86,7 @@ def test_transform_on_pil_and_tensors_matches_extract(tiny, picture):
     assert torch.allclose(flat, expect.view(3, 1, 1).expand(3, 224, 224), atol=1e-6)
 
 
+@pytest.mark.slow
 def test_registry_name_and_alias():
     model, dim, transform, metadata = load_model("stp_vitb", pretrained=False)
     assert dim == 768 and model.model_name == "vit-b16"

@@ -54,6 +54,7 @@ def _hand_cls_attention(sd, x):
     return probs, probs[:, :, 0, 1:].mean(dim=1).reshape(n, gh, gw)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("hw", [(224, 224), (160, 240)])
 def test_map_equals_hand_computation(tiny, hw):
     sd, _, enc = tiny
@@ -96,6 +97,7 @@ def test_picture_follows_the_data_config(tiny):
     assert attention_picture(crop, IMAGE).size == (224, 224)  # centre crop: drawn on what the encoder saw
 
 
+@pytest.mark.slow
 def test_cli_writes_a_png_in_a_subprocess(tiny, tmp_path):
     _, path, enc = tiny
     out = tmp_path / "map.png"

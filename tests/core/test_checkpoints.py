@@ -116,6 +116,7 @@ def test_timm_classifier_vit_names_unexpected_and_missing_keys(tmp_path):
     assert "expected for ViT with embed_dim=64" in msg
 
 
+@pytest.mark.slow
 def test_vit_small_weights_with_vit_base_arch_name_the_mis_shaped_keys(tmp_path):
     vits = random_state_dict("encoder", seed=1, embed_dim=384, depth=12, num_heads=6)
     path = write_bare_state_dict(tmp_path / "vits.pth", vits)
@@ -325,6 +326,7 @@ def test_variants_without_published_weights(name, monkeypatch):
     assert "released only vit-b16" in msg and f"load_stp({name!r}, pretrained=False)" in msg
 
 
+@pytest.mark.slow
 def test_vit_s16_untrained_has_the_right_widths():
     enc = load_stp("vit-s16", pretrained=False)
     assert (enc.embed_dim, len(enc.blocks), enc.blocks[0].attn.num_heads) == (384, 12, 6)
@@ -392,6 +394,7 @@ def test_published_data_config():
         DataConfig(resize_mode="crop")
 
 
+@pytest.mark.slow
 def test_loaded_encoders_carry_the_data_config(tiny_bare):
     assert load_stp("vit-s16", pretrained=False).data_config == get_variant("vit-s16").data
     assert load_stp(tiny_bare, arch=TINY_ARCH).data_config == DataConfig()
@@ -423,6 +426,7 @@ def test_save_pretrained_keeps_a_custom_data_config(tiny_sd, tmp_path):
     assert load_stp(save_pretrained(enc, tmp_path / "m")).data_config == cfg
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
 def test_save_pretrained_from_half_precision_writes_float32(dtype, tiny_bare, tmp_path, batch):
     from safetensors import safe_open
@@ -449,6 +453,7 @@ def test_torch_save_of_a_half_precision_state_dict_loads(tiny_bare, tmp_path):
     assert _state_equal(back, half)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("writer", ["training", "full", "encoder", "safetensors"])
 def test_convert_round_trip(writer, tiny_full_sd, tmp_path, batch):
     src = tmp_path / "src"

@@ -89,6 +89,7 @@ def test_console_script(work):
     assert_one_line_error(bad, "--out must end in .npy, .safetensors, .pt", "feats.txt")
 
 
+@pytest.mark.slow
 def test_info_vit_b16(work):
     proc = run(work, "info", "vit-b16")
     assert proc.returncode == 0, proc.stderr
@@ -102,6 +103,7 @@ def test_info_vit_b16(work):
     assert info["data_config"]["input_size"] == [224, 224] and info["data_config"]["resize_mode"] == "squash"
 
 
+@pytest.mark.slow
 def test_info_shows_the_effective_source(work):
     proc = run(work, "info", "vit-b16", env={"STP_HUB_REPO_ID": "mirror/stp", "STP_HUB_REVISION": "v2"})
     assert proc.returncode == 0, proc.stderr
@@ -118,6 +120,7 @@ def test_info_unknown_model(work):
 
 
 # ---------------------------------------------------------------------------- extract
+@pytest.mark.slow
 def test_extract_directory_to_npy(work):
     out = work["root"] / "out" / "dir.npy"
     proc = run(work, "extract", "imgs", "--model", work["ckpt"], "--out", out, "--batch-size", "2", "--quiet")
@@ -130,6 +133,7 @@ def test_extract_directory_to_npy(work):
     assert torch.equal(feats, library_features(work["ckpt"], record["files"], work["root"]))
 
 
+@pytest.mark.slow
 def test_extract_globs_to_safetensors(work):
     from safetensors import safe_open
 
@@ -144,6 +148,7 @@ def test_extract_globs_to_safetensors(work):
     assert torch.equal(feats, library_features(work["ckpt"], files, work["root"]))
 
 
+@pytest.mark.slow
 def test_extract_explicit_files_to_pt_in_the_given_order(work):
     out = work["root"] / "files.pt"
     proc = run(work, "extract", "imgs/b.png", "imgs/sub/c.jpg", "imgs/a.png", "imgs/b.png",
@@ -154,6 +159,7 @@ def test_extract_explicit_files_to_pt_in_the_given_order(work):
     assert torch.equal(saved["features"], library_features(work["ckpt"], saved["files"], work["root"]))
 
 
+@pytest.mark.slow
 def test_extract_refuses_to_overwrite_without_force(work):
     out = work["root"] / "exists.npy"
     out.write_bytes(b"precious")
@@ -188,6 +194,7 @@ def test_extract_folder_without_images(work):
                           "no images", "no_images")
 
 
+@pytest.mark.slow
 def test_extract_corrupt_image_names_the_file(work):
     folder = work["root"] / "with_broken"
     folder.mkdir()
@@ -209,6 +216,7 @@ class _Payload:
         return (open, (self.marker, "w"))
 
 
+@pytest.mark.slow
 def test_extract_with_a_hostile_or_corrupt_checkpoint(work):
     class_marker = work["root"] / "PWNED"
     hostile = work["root"] / "hostile.pth"
@@ -224,6 +232,7 @@ def test_extract_with_a_hostile_or_corrupt_checkpoint(work):
     assert_one_line_error(proc, "truncated.pth", "not a readable PyTorch checkpoint", "download it again")
 
 
+@pytest.mark.slow
 def test_extract_offline_without_cache_prints_the_offline_paragraph(work):
     out = work["root"] / "offline.npy"
     hf_home = work["root"] / "empty_hf_home"
@@ -237,6 +246,7 @@ def test_extract_offline_without_cache_prints_the_offline_paragraph(work):
 
 
 # ---------------------------------------------------------------------------- convert
+@pytest.mark.slow
 def test_convert_then_load_is_bit_identical(work):
     dst = work["root"] / "converted"
     proc = run(work, "convert", work["ckpt"], dst)

@@ -87,6 +87,7 @@ def test_parent_train_keeps_frozen_encoder_in_eval_until_unfreeze(enc):
     assert _all_modules_training(enc) == {False} and head.training
 
 
+@pytest.mark.slow
 def test_optimizer_step_on_policy_head_leaves_encoder_bitwise_unchanged(enc):
     torch.manual_seed(0)
     head = nn.Linear(D, 4)
@@ -115,6 +116,7 @@ def test_optimizer_step_on_policy_head_leaves_encoder_bitwise_unchanged(enc):
 
 
 # ---------------------------------------------------------------------------- dtype and device
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype, expected", [
     ("fp32", torch.float32), (torch.bfloat16, torch.bfloat16), ("fp16", torch.float16),
 ])
@@ -188,6 +190,7 @@ def test_cuda_device_and_dtype(dtype, tiny_pth, tiny_sd):
 
 
 # ---------------------------------------------------------------------------- [CLS] and references
+@pytest.mark.slow
 @pytest.mark.parametrize("size", [(224, 224), (256, 256), (240, 320)])
 def test_cls_is_token_zero_and_matches_the_explicit_reference(size, enc, tiny_sd):
     x = _images(2, *size)
@@ -224,6 +227,7 @@ def test_buffer_equals_formula_and_checkpoint_table_at_224(enc, tiny_sd, tiny_pt
     assert torch.equal(STPEncoder(TINY_ARCH).pos_embed, expected)
 
 
+@pytest.mark.slow
 def test_vitb_buffer_equals_formula_and_the_published_layout_table(vitb_sd):
     enc = load_stp("vit-b16", pretrained=False)
     expected = torch.from_numpy(sincos_table(14, 14, 768)).unsqueeze(0)
@@ -247,6 +251,7 @@ def test_14x14_rows_are_contained_exactly_in_the_16x16_table(enc):
             assert torch.equal(t14[1 + i * 14 + j], t16[1 + i * 16 + j]), (i, j)
 
 
+@pytest.mark.slow
 def test_table_for_a_new_grid_follows_dtype_changes(enc, tiny_sd):
     """A table cached at fp32 for 15x20 is not reused after .to(bf16)."""
     x = _images(1, 240, 320)

@@ -51,6 +51,7 @@ def plain_cls(enc: STPEncoder, images) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------- folded normalisation
+@pytest.mark.slow
 @pytest.mark.parametrize("data", [DataConfig(), DataConfig(mean=(0.5, 0.4, 0.3), std=(0.2, 0.25, 0.3))],
                          ids=["imagenet", "custom-mean-std"])
 def test_folded_uint8_matches_plain_path(data):
@@ -77,6 +78,7 @@ def test_uint8_and_float_inputs_agree():
     assert (enc.extract(imgs) - enc.extract(as_float)).abs().max().item() <= FOLD_TOL
 
 
+@pytest.mark.slow
 def test_vitb_folded_matches_plain_path(vitb_sd):
     sd, _, _ = split_encoder(vitb_sd)
     enc = build_encoder(ArchConfig(), dict(sd))
@@ -84,6 +86,7 @@ def test_vitb_folded_matches_plain_path(vitb_sd):
     assert (enc.extract(imgs) - plain_cls(enc, imgs)).abs().max().item() <= FOLD_TOL
 
 
+@pytest.mark.slow
 def test_fold_follows_weight_changes():
     enc = tiny_encoder()
     imgs = uint8_images(2)
@@ -98,6 +101,7 @@ def test_fold_follows_weight_changes():
     assert (enc.extract(imgs) - plain_cls(enc, imgs)).abs().max().item() <= FOLD_TOL
 
 
+@pytest.mark.slow
 def test_fold_follows_dtype_change():
     enc = tiny_encoder()
     imgs = uint8_images(2)
@@ -108,6 +112,7 @@ def test_fold_follows_dtype_change():
 
 
 # ---------------------------------------------------------------------------- position table, dtypes
+@pytest.mark.slow
 def test_single_pass_pos_embed_is_exact():
     enc = tiny_encoder()
     x = torch.randn(3, 3, 224, 224)
@@ -125,6 +130,7 @@ def test_single_pass_pos_embed_is_exact():
     assert torch.equal(fast, slow.detach())
 
 
+@pytest.mark.slow
 def test_unfrozen_training_still_backpropagates():
     enc = tiny_encoder().unfreeze()
     enc.train()
@@ -150,6 +156,7 @@ class _FloatOutputs(torch.utils._python_dispatch.TorchDispatchMode):
         return out
 
 
+@pytest.mark.slow
 def test_bf16_nothing_upcasts_per_call():
     enc = tiny_encoder(dtype="bf16")
     imgs = uint8_images(2)
@@ -176,6 +183,7 @@ class _Ops(torch.utils._python_dispatch.TorchDispatchMode):
         return func(*args, **(kwargs or {}))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["fp32", "bf16"])
 def test_fused_blocks_match_timm_blocks_and_step_aside_for_hooks(dtype):
     if not _mkldnn_fused({"fp32": torch.float32, "bf16": torch.bfloat16}[dtype]):
@@ -234,6 +242,7 @@ def test_thread_limit_restores_after_an_error_and_rejects_bad_values():
 
 
 # ---------------------------------------------------------------------------- torch.compile
+@pytest.mark.slow
 def test_compile_with_an_unknown_backend_warns_and_runs_eager():
     enc = tiny_encoder()
     imgs = uint8_images(2)
@@ -244,6 +253,7 @@ def test_compile_with_an_unknown_backend_warns_and_runs_eager():
     assert torch.equal(enc.extract(imgs), want)
 
 
+@pytest.mark.slow
 def test_compile_without_a_cxx_compiler_warns_and_runs_eager():
     inductor = pytest.importorskip("torch._inductor.config")
     enc = tiny_encoder(seed=5)
@@ -260,6 +270,7 @@ def test_compile_without_a_cxx_compiler_warns_and_runs_eager():
     assert (enc.extract(imgs) - want).abs().max().item() <= FOLD_TOL  # stays eager, no new warning
 
 
+@pytest.mark.slow
 def test_compiled_plumbing_matches_eager_and_follows_weight_changes():
     """The dynamo 'eager' backend: the compiled call path without a C++ toolchain (fast)."""
     enc = tiny_encoder()
@@ -283,6 +294,7 @@ def test_compiled_plumbing_matches_eager_and_follows_weight_changes():
     pickle.loads(pickle.dumps(enc))
 
 
+@pytest.mark.slow
 def test_compiled_path_runs_a_large_cpu_batch_in_fixed_chunks(monkeypatch):
     """Like the eager fused blocks, the compiled call sees chunks of ~FUSED_ROWS token rows
     (here forced to 2 images): chunks 2, 2, 1 for 5 images, and the same features."""
@@ -302,6 +314,7 @@ def test_compiled_path_runs_a_large_cpu_batch_in_fixed_chunks(monkeypatch):
     assert (got - want).abs().max().item() <= FOLD_TOL
 
 
+@pytest.mark.slow
 def test_load_stp_compile_flag():
     enc = load_stp("vit-b16", pretrained=False, compile=True)
     assert enc.is_compiled and enc._compiler.opts["freezing"] is True

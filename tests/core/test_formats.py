@@ -60,6 +60,7 @@ def encoder_file_features(vitb_files, batch, tmp_path_factory):
     shutil.rmtree(cache, ignore_errors=True)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("container", CONTAINERS)
 def test_every_container_matches_reference(container, published, batch, reference, encoder_file_features):
     enc = stp_hub.load_stp(published(container))
@@ -77,6 +78,7 @@ def test_every_container_matches_reference(container, published, batch, referenc
     assert torch.equal(enc.pos_embed, stp_hub.checkpoints.read_checkpoint(published(container)).state_dict["pos_embed"])
 
 
+@pytest.mark.slow
 def test_training_checkpoint_reports_its_container_and_epoch(published):
     enc = stp_hub.load_stp(published("training"))
     assert enc.source_info["container"] == "training"
@@ -84,6 +86,7 @@ def test_training_checkpoint_reports_its_container_and_epoch(published):
     assert enc.source_info["identity"].startswith("sha256:")
 
 
+@pytest.mark.slow
 def test_pth_is_converted_once_then_served_from_safetensors(vitb_files, batch, tmp_path, monkeypatch):
     monkeypatch.setenv("STP_HUB_CACHE", str(tmp_path / "c"))
     first = stp_hub.load_stp(vitb_files["full"])
@@ -96,6 +99,7 @@ def test_pth_is_converted_once_then_served_from_safetensors(vitb_files, batch, t
         assert torch.equal(first(batch), second(batch))
 
 
+@pytest.mark.slow
 def test_corrupt_converted_cache_is_detected_and_rebuilt(vitb_files, batch, tmp_path, monkeypatch):
     monkeypatch.setenv("STP_HUB_CACHE", str(tmp_path / "c"))
     good = stp_hub.load_stp(vitb_files["encoder"])
@@ -110,6 +114,7 @@ def test_corrupt_converted_cache_is_detected_and_rebuilt(vitb_files, batch, tmp_
     assert again.source_info["epoch"] == 49  # rebuilt from the .pth, not read from the bad copy
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("container", ["training", "encoder"])
 def test_convert_round_trip_is_bit_identical(container, published, batch, tmp_path):
     out = stp_hub.convert(published(container), tmp_path / "out")

@@ -57,6 +57,7 @@ def _downloads(hub):
     return [p for m, p in hub.requests if m == "GET" and "/resolve/" in p]
 
 
+@pytest.mark.slow
 def test_download_then_cached_reload_then_offline(hub, tmp_path, vitb_sd):
     hf_home, cache = tmp_path / "hf", tmp_path / "stp"
     first = _run(hub, hf_home, cache)
@@ -78,6 +79,7 @@ def test_download_then_cached_reload_then_offline(hub, tmp_path, vitb_sd):
     assert hub.requests == [], "requests were made while HF_HUB_OFFLINE=1"
 
 
+@pytest.mark.slow
 def test_fallback_from_encoder_file_to_full_file(hub, tmp_path):
     hub.remove_file(REPO, "stp_vitb_encoder.pth")
     out = _run(hub, tmp_path / "hf", tmp_path / "stp")
@@ -89,6 +91,7 @@ def test_fallback_from_encoder_file_to_full_file(hub, tmp_path):
     assert off["rc"] == 0 and off["cls"] == out["cls"] and hub.requests == []
 
 
+@pytest.mark.slow
 def test_same_features_from_either_file(hub, tmp_path):
     a = _run(hub, tmp_path / "hf1", tmp_path / "stp1")
     hub.remove_file(REPO, "stp_vitb_encoder.pth")
@@ -96,6 +99,7 @@ def test_same_features_from_either_file(hub, tmp_path):
     assert a["rc"] == b["rc"] == 0 and a["cls"] == b["cls"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("lie", ["truncate", "corrupt"])
 def test_bad_download_gives_clear_error_and_does_not_poison_the_cache(lie, hub, tmp_path, vitb_files):
     good = vitb_files["encoder"]
@@ -126,6 +130,7 @@ def test_bad_download_gives_clear_error_and_does_not_poison_the_cache(lie, hub, 
     assert not list(Path(cache).rglob("*.tmp")), "a temp file was left behind"
 
 
+@pytest.mark.slow
 def test_offline_without_cache_prints_the_paragraph(hub, tmp_path):
     out = _run(hub, tmp_path / "hf", tmp_path / "stp", offline=True)
     assert out["rc"] == 3 and out["error"] == "WeightsUnavailableError"
@@ -137,6 +142,7 @@ def test_offline_without_cache_prints_the_paragraph(hub, tmp_path):
     assert "Traceback" not in out["stderr"]
 
 
+@pytest.mark.slow
 def test_repo_id_and_revision_overrides(hub, tmp_path, vitb_files):
     hub.add_repo("someone/STP-mirror", {"stp_vitb_encoder.pth": vitb_files["encoder"]})
     by_env = _run(hub, tmp_path / "hf", tmp_path / "stp", env={"STP_HUB_REPO_ID": "someone/STP-mirror"})
@@ -149,6 +155,7 @@ def test_repo_id_and_revision_overrides(hub, tmp_path, vitb_files):
     assert badrev["rc"] == 3 and "v9" in badrev["message"]
 
 
+@pytest.mark.slow
 def test_hf_hub_prefix_loads_stp_hub_format(hub, tmp_path, vitb_files):
     import stp_hub
 
@@ -168,6 +175,7 @@ def test_hf_hub_prefix_loads_stp_hub_format(hub, tmp_path, vitb_files):
     assert got["cls"] == ref["cls"] and got["name"] == "vit-b16"
 
 
+@pytest.mark.slow
 def test_force_download_reaches_huggingface_hub(hub, tmp_path):
     """``from_pretrained`` is the mixin's own, and ``force_download`` goes through to ``hf_hub_download``."""
     import stp_hub

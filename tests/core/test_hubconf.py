@@ -30,6 +30,7 @@ def test_dependencies_and_entry_points_are_listed():
     assert entries == {"stp_vit_b16", "stp_vit_s16", "stp_vit_l16", "stp_encoder"}
 
 
+@pytest.mark.slow
 def test_vit_b16_untrained_through_torch_hub():
     enc = torch.hub.load(REPO, "stp_vit_b16", source="local", pretrained=False)
     assert isinstance(enc, STPEncoder) and enc.arch == get_variant("vit-b16").arch
@@ -46,6 +47,7 @@ def tiny_file(tmp_path):
     return sd, write_encoder_pth(tmp_path / "tiny_encoder.pth", sd)
 
 
+@pytest.mark.slow
 def test_local_checkpoint_kwarg(tiny_file):
     sd, path = tiny_file
     enc = torch.hub.load(REPO, "stp_encoder", str(path), source="local")

@@ -265,6 +265,7 @@ def test_blank_base_model_means_none():
     assert render_model_card("vit-b16", base_model=" ") == render_model_card("vit-b16")
 
 
+@pytest.mark.slow
 def test_save_pretrained_writes_a_parseable_card(tmp_path: Path):
     loader = pytest.importorskip("stp_hub.loader")
     enc = loader.load_stp("vit-s16", pretrained=False)  # random init: no download, no cache

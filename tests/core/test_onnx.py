@@ -48,6 +48,7 @@ def images(n: int, seed: int = 0) -> torch.Tensor:
     return Preprocessor()(torch.randint(0, 256, (n, 224, 224, 3), dtype=torch.uint8, generator=g))
 
 
+@pytest.mark.slow
 def test_fixed_batch(tiny, tmp_path):
     res = export_onnx(tiny, tmp_path / "enc.onnx", batch_size=2)
     onnx.checker.check_model(str(res.path))
@@ -62,6 +63,7 @@ def test_fixed_batch(tiny, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["enc.onnx"]  # no temp or external-data files
 
 
+@pytest.mark.slow
 def test_dynamic_batch(tiny, tmp_path):
     res = export_onnx(tiny, tmp_path / "dyn.onnx", dynamic_batch=True)
     sess = ort.InferenceSession(str(res.path), providers=["CPUExecutionProvider"])
@@ -71,6 +73,7 @@ def test_dynamic_batch(tiny, tmp_path):
         assert np.abs(run_onnx(res.path, x) - torch_cls(tiny, x)).max() <= TOL
 
 
+@pytest.mark.slow
 def test_bf16_encoder_is_exported_from_a_float32_copy(tiny, tmp_path):
     enc = build_encoder(TINY, tiny.state_dict(), dtype="bf16")
     res = export_onnx(enc, tmp_path / "from_bf16.onnx")
@@ -80,6 +83,7 @@ def test_bf16_encoder_is_exported_from_a_float32_copy(tiny, tmp_path):
     assert np.abs(run_onnx(res.path, x) - torch_cls(upcast, x)).max() <= TOL
 
 
+@pytest.mark.slow
 def test_refuses_to_overwrite_and_failed_check_leaves_nothing(tiny, tmp_path):
     target = tmp_path / "enc.onnx"
     target.write_bytes(b"keep me")
@@ -96,6 +100,7 @@ def test_refuses_to_overwrite_and_failed_check_leaves_nothing(tiny, tmp_path):
         export_onnx(tiny, tmp_path / "enc.bin")
 
 
+@pytest.mark.slow
 def test_cli(tmp_path, capsys):
     sd = random_state_dict("encoder", seed=1, embed_dim=64, depth=2, num_heads=4)
     ckpt = write_encoder_pth(tmp_path / "tiny_encoder.pth", sd, num_heads=4)
@@ -111,6 +116,7 @@ def test_cli(tmp_path, capsys):
     assert "must end in .onnx" in capsys.readouterr().err
 
 
+@pytest.mark.slow
 def test_vitb(vitb_sd, tmp_path):
     sd, _, _ = split_encoder(vitb_sd)
     enc = build_encoder(ArchConfig(), dict(sd))

@@ -54,6 +54,7 @@ def fp32_features(vitb_encoder_sd, inputs):
     return features(vitb_encoder_sd, "fp32", inputs)
 
 
+@pytest.mark.slow
 def test_fp32_matches_float64_reference(vitb_encoder_sd, inputs, fp32_features):
     v = get_variant("vit-b16")
     pre = Preprocessor(v.data)
@@ -64,6 +65,7 @@ def test_fp32_matches_float64_reference(vitb_encoder_sd, inputs, fp32_features):
     assert rel.max().item() <= FP32_VS_F64_REL, rel
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("dtype", ["bf16", "fp16"])
 def test_reduced_precision_close_to_fp32(vitb_encoder_sd, inputs, fp32_features, dtype):
     got = features(vitb_encoder_sd, dtype, inputs)
@@ -75,6 +77,7 @@ def test_reduced_precision_close_to_fp32(vitb_encoder_sd, inputs, fp32_features,
     assert rel.max().item() > 1e-5
 
 
+@pytest.mark.slow
 def test_bf16_forward_on_normalised_input_close_to_fp32(vitb_encoder_sd, inputs, fp32_features):
     """The plain path (normalised float input, ``enc(x)``) has the same precision as extract's uint8 path."""
     v = get_variant("vit-b16")
@@ -113,6 +116,7 @@ def test_cast_read_of_safetensors_equals_mmap_then_cast(tmp_path, dtype):
         read_checkpoint(path, dtype=dtype)
 
 
+@pytest.mark.slow
 def test_bf16_load_stp_from_safetensors_equals_cast_after_load(tmp_path, vitb_encoder_sd):
     from stp_hub.loader import load_stp, save_pretrained
 

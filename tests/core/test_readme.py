@@ -5,6 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import pytest
+
 from tests.kit.hubserver import FakeHub, run_hf_client
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -19,6 +21,7 @@ def test_readme_has_python_snippets():
     assert len(readme_python_blocks()) >= 2
 
 
+@pytest.mark.slow
 def test_readme_python_snippets_run(vitb_files, tmp_path):
     work = tmp_path / "work"
     work.mkdir()

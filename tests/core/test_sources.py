@@ -160,6 +160,7 @@ def test_typed_sources_are_accepted_and_read_the_same(tiny_file, tmp_path):
         load_stp(FileSource(tiny_file), pretrained=False)
 
 
+@pytest.mark.slow
 def test_load_pretrain_model_refuses_an_encoder_only_hub_repo():
     from stp_hub.pretrain.model import load_pretrain_model
 

@@ -215,6 +215,7 @@ def test_reference_regenerates_table_for_other_grids(tiny_sd):
     assert (got - want).abs().max().item() <= 1e-4
 
 
+@pytest.mark.slow
 def test_reference_cls_matches_timm_vitb_real_size():
     import timm
 

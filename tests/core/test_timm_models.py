@@ -39,6 +39,7 @@ def _run_parallel(*codes: str) -> list:
 
 
 # ---------------------------------------------------------------------------- registration
+@pytest.mark.slow
 def test_registration_is_explicit_and_works_in_either_import_order():
     later, first = _run_parallel(r"""
 import json, sys, time

@@ -97,6 +97,7 @@ KINDS = {
 UINT8_KINDS = [k for k in KINDS if "float" not in k]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", list(KINDS))
 def test_every_input_kind_equals_the_normalised_tensor(kind, enc, photos224):
     ref = reference_normalise(photos224)
@@ -122,6 +123,7 @@ def test_a_single_image_is_a_batch_of_one(single, enc, photos224):
     assert torch.equal(feats, enc.extract([Image.fromarray(photos224[0])]))
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind", UINT8_KINDS)
 def test_uint8_kinds_of_any_size_give_bitwise_identical_features(kind, enc, photos):
     """Same pixels, same path: PIL, numpy and torch of the original photos agree exactly."""
@@ -243,6 +245,7 @@ def _gray_inputs(g: np.ndarray) -> dict:
     }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("index", [0, 2], ids=["astronaut", "chelsea"])
 def test_grayscale_equals_rgb_with_the_grey_replicated(index, enc, photos):
     g = np.asarray(Image.fromarray(photos[index]).convert("L")).copy()
@@ -261,6 +264,7 @@ def test_grayscale_at_input_size_equals_the_normalised_tensor(enc, photos224):
         assert (preprocess(x) - ref).abs().max().item() <= NORM_ATOL, name
 
 
+@pytest.mark.slow
 def test_rgba_drops_alpha(enc, photos):
     rgb = photos[1]
     alpha = np.random.default_rng(0).integers(0, 256, rgb.shape[:2], dtype=np.uint8)
@@ -313,6 +317,7 @@ def test_list_mixing_pil_numpy_and_torch(enc, photos):
     assert torch.equal(enc.extract(mixed), enc.extract([Image.fromarray(p) for p in photos]))
 
 
+@pytest.mark.slow
 def test_batch_size_does_not_change_features(enc, photos):
     images = [Image.fromarray(p) for p in photos] + list(photos) + [photos[0][::2, ::3].copy()]
     a, b = enc.extract(images, batch_size=3), enc.extract(images, batch_size=32)

@@ -167,6 +167,7 @@ def test_patch_embed_names_a_size_that_is_not_a_multiple_of_the_patch():
         pe(torch.randn(1, 3, 30, 32))
 
 
+@pytest.mark.slow
 def test_the_inference_path_imports_neither_timm_nor_torchvision(tmp_path):
     """Loading an encoder and computing a feature never imports timm (which imports torchvision and
     torch._dynamo: ~1.5 s of a warm load on the benchmark machine)."""

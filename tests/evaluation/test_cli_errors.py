@@ -54,6 +54,7 @@ def test_no_gl_names_the_fix(tmp_path):
     _one_line_error(out, "cannot render offscreen", "MUJOCO_GL=egl")
 
 
+@pytest.mark.slow
 def test_an_unsupported_suite_says_so(tmp_path):
     _one_line_error(_cli(*RUN, str(tmp_path), "--suite", "trifinger", "--task", "move_cube"), "trifinger",
                     "not supported")

@@ -179,6 +179,7 @@ def test_forward_float64_and_bf16_inputs_are_cast(tiny_enc):
         torch.testing.assert_close(tiny_enc(x.bfloat16()), ref, rtol=0, atol=0.15)
 
 
+@pytest.mark.slow
 @settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(hnp.arrays(np.uint8, st.tuples(st.integers(1, 3), st.integers(1, 40), st.integers(1, 40), st.just(3))))
 def test_every_uint8_batch_reads_the_same_in_every_kind(tiny_enc, x):

@@ -246,6 +246,7 @@ def _limit_file_size(nbytes):
     return set_limit
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("existing,suffix", [
     case("fresh", False, ".npy", expect="full disk: one line, no output, no temp file"),
     case("over_old_pair", True, ".npy", expect="full disk with --force: the old pair is intact"),

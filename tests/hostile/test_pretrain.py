@@ -112,6 +112,7 @@ TAMPER = [
 ]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", TAMPER)
 def test_resume_from_a_damaged_last_checkpoint(how, run_dir, tmp_path):
     import os

@@ -8,9 +8,12 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "post_pretrain_on_demos.py"
 
 
+@pytest.mark.slow
 def test_post_pretrain_example_smoke(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}  # the smoke run must need no network
     res = subprocess.run([sys.executable, str(EXAMPLE), "--smoke", "--out", str(tmp_path / "work")], env=env,

@@ -52,6 +52,7 @@ def run(demos, tmp_path_factory) -> dict:
 
 
 # ----------------------------------------------------------------------------- train
+@pytest.mark.slow
 def test_train_writes_log_checkpoints_and_config(run):
     d, s = run["dir"], run["summary"]
     assert s["steps"] == 4 and s["steps_per_epoch"] == 6 and s["total_steps"] == 12
@@ -69,6 +70,7 @@ def test_train_writes_log_checkpoints_and_config(run):
     assert "Traceback" not in run["stderr"]
 
 
+@pytest.mark.slow
 def test_run_checkpoint_is_a_published_layout_file(run):
     arch, dec = resolve_arch("tiny", None, SIZE)
     ck = read_checkpoint(run["dir"] / "last.pth")
@@ -79,6 +81,7 @@ def test_run_checkpoint_is_a_published_layout_file(run):
         assert torch.equal(v, ck.state_dict[k]), k
 
 
+@pytest.mark.slow
 def test_resume_from_a_run_dir_or_a_file(run, tmp_path):
     import shutil
 
@@ -94,6 +97,7 @@ def test_resume_from_a_run_dir_or_a_file(run, tmp_path):
 
 
 # ----------------------------------------------------------------------------- export
+@pytest.mark.slow
 def test_export_loads_with_load_stp_bit_identical(run, tmp_path):
     out, pth = tmp_path / "exported", tmp_path / "full.pth"
     res = cli("export", run["dir"], out, "--pth", pth)
@@ -120,6 +124,7 @@ def test_export_loads_with_load_stp_bit_identical(run, tmp_path):
         assert torch.equal(v, trained[k]), k
 
 
+@pytest.mark.slow
 def test_export_refuses_to_overwrite(run, tmp_path, capsys):
     out = tmp_path / "exported"
     out.mkdir()
@@ -134,6 +139,7 @@ def expected_grid_size(panel: int) -> tuple:
     return 3 * panel + 4 * 4, label_height(True) + 2 * panel + 3 * 4
 
 
+@pytest.mark.slow
 def test_visualize_a_pair_from_an_episode(run, demos, tmp_path):
     png = tmp_path / "grid.png"
     res = cli("visualize", "--checkpoint", run["dir"], "--video", sorted(demos.glob("*.npy"))[0], "--index", "0",
@@ -144,6 +150,7 @@ def test_visualize_a_pair_from_an_episode(run, demos, tmp_path):
     assert img.size == expected_grid_size(SIZE * 3)  # default scale: 192 px panels for 64 px frames
 
 
+@pytest.mark.slow
 def test_visualize_two_image_files(run, demos, tmp_path, capsys):
     ep = np.load(sorted(demos.glob("*.npy"))[1])
     Image.fromarray(ep[2]).save(tmp_path / "cur.png")
@@ -216,6 +223,7 @@ def test_render_grid_real_model_keeps_visible_patches_and_predicts_the_rest():
 
 
 # ----------------------------------------------------------------------------- errors
+@pytest.mark.slow
 def test_config_error_exits_2_with_one_line_and_no_traceback(demos, tmp_path):
     res = cli("train", "--data", demos, "--out", tmp_path / "r", "--batch-size", "50", *TRAIN_ARGS[:2],
               "--input-size", str(SIZE))

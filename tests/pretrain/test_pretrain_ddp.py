@@ -72,6 +72,7 @@ def cfg_dict(demos: Path, out: Path, **kw) -> dict:
     return base
 
 
+@pytest.mark.slow
 def test_ddp_gradients_match_single_process_for_the_same_global_batch(demos, tmp_path):
     """2 processes x batch 1 x accumulation 2 (the no_sync path) == 1 process x batch 4, to 1e-5."""
     script = tmp_path / "grads.py"
@@ -93,6 +94,7 @@ def test_ddp_gradients_match_single_process_for_the_same_global_batch(demos, tmp
         torch.testing.assert_close(g_ddp[n], g_one[n], rtol=1e-4, atol=1e-5, msg=n)
 
 
+@pytest.mark.slow
 def test_torchrun_two_processes_train_save_resume_and_match_one_process(demos, tmp_path):
     run = tmp_path / "ddp_run"
     common = ["--arch", "tiny", "--input-size", str(SIZE), "--batch-size", "2", "--epochs", "4",

@@ -62,6 +62,7 @@ def held_out_losses(model, held: Path) -> dict:
             "loss_future": out.loss_future.item(), "copy_baseline": baseline.item()}
 
 
+@pytest.mark.slow
 def test_tiny_stp_learns_motion_on_moving_shapes(tmp_path):
     train_dir = write_episodes(tmp_path / "train", range(48))
     held = write_episodes(tmp_path / "held", range(1000, 1016))

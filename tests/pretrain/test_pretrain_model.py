@@ -107,6 +107,7 @@ def vitb():
 
 
 # ---------------------------------------------------------------------------- 1. parity
+@pytest.mark.slow
 def test_parity_vitb_224_masks_keep_49_and_9(vitb):
     model, sd = vitb
     cur, fut, nc, nf = frames(2, 224, 224, seed=11)
@@ -115,6 +116,7 @@ def test_parity_vitb_224_masks_keep_49_and_9(vitb):
     assert ((out.mask_current == 0).sum(1) == 49).all() and ((out.mask_future == 0).sum(1) == 9).all()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("size", [(224, 224), (160, 224), (240, 176)])
 def test_parity_tiny_any_grid(tiny_sd, size):
     cur, fut, nc, nf = frames(2, *size, seed=5)
@@ -125,6 +127,7 @@ def test_parity_tiny_any_grid(tiny_sd, size):
     assert ((out.mask_future == 0).sum(1) == int(length * (1 - 0.95))).all()
 
 
+@pytest.mark.slow
 def test_parity_other_ratios_and_no_norm_pix(tiny_sd):
     cur, fut, nc, nf = frames(1, 224, 224, seed=8)
     model = tiny_model(tiny_sd, mask_ratio_current=0.6, mask_ratio_future=0.9, norm_pix_loss=False)
@@ -132,6 +135,7 @@ def test_parity_other_ratios_and_no_norm_pix(tiny_sd):
                              mask_ratio_current=0.6, mask_ratio_future=0.9, norm_pix_loss=False)
 
 
+@pytest.mark.slow
 def test_loss_weights_combine_the_two_losses(tiny_sd):
     cur, fut, nc, nf = frames(2, 224, 224, seed=2)
     model = tiny_model(tiny_sd, loss_weights=(0.5, 2.0)).eval()
@@ -141,6 +145,7 @@ def test_loss_weights_combine_the_two_losses(tiny_sd):
     assert rel(out.loss, expected) <= LOSS_RTOL
 
 
+@pytest.mark.slow
 def test_forward_mae_is_the_spatial_branch(tiny_sd):
     cur, fut, nc, nf = frames(2, 224, 224, seed=4)
     model = tiny_model(tiny_sd).eval()
@@ -153,6 +158,7 @@ def test_forward_mae_is_the_spatial_branch(tiny_sd):
 
 
 # ---------------------------------------------------------------------------- 2. FLOPs
+@pytest.mark.slow
 def test_flops_match_the_paper(vitb):
     """34.53 GFLOPs (STP) and 19.56 (MAE-only) per pair, 224^2, batch 1, 2 x MAC.
 
@@ -173,6 +179,7 @@ def test_flops_match_the_paper(vitb):
 
 
 # ---------------------------------------------------------------------------- 3. layout
+@pytest.mark.slow
 def test_published_state_dict_is_the_spec_layout_key_for_key(vitb):
     model, sd = vitb
     spec = load_spec()
@@ -243,6 +250,7 @@ def test_non_strict_load_reports_missing_but_never_accepts_bad_shapes(tiny_sd):
 
 
 # ---------------------------------------------------------------------------- 4. random init
+@pytest.mark.slow
 def test_random_init_is_mae_style():
     m = STPPretrainModel(ArchConfig(embed_dim=768, depth=1, num_heads=12), DecoderConfig(depth=1))
     for name, mod in m.named_modules():
@@ -264,6 +272,7 @@ def test_random_init_is_mae_style():
     assert all(p.requires_grad for p in m.parameters())
 
 
+@pytest.mark.slow
 def test_masks_follow_the_noise():
     m = tiny_model().eval()
     cur, fut, nc, nf = frames(3, 224, 224, seed=1)
@@ -283,6 +292,7 @@ def test_masks_follow_the_noise():
     assert ((c.mask_current == 0).sum(1) == 49).all() and ((d.mask_future == 0).sum(1) == 9).all()
 
 
+@pytest.mark.slow
 def test_loss_is_finite_and_gradients_reach_encoder_and_both_decoders():
     m = tiny_model().train()
     cur, fut, nc, nf = frames(2, 224, 224, seed=3)
@@ -303,6 +313,7 @@ def test_loss_is_finite_and_gradients_reach_encoder_and_both_decoders():
     assert nonzero(m.decoder_pred_1.weight) and nonzero(m.encoder.blocks[1].mlp.fc1.weight)
 
 
+@pytest.mark.slow
 def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_sd):
     cur, fut, nc, nf = frames(2, 224, 224, seed=6)
     grads = []
@@ -346,6 +357,7 @@ def test_joint_self_ablation_runs_and_has_its_own_layout(tiny_sd):
     assert all(torch.equal(again.published_state_dict()[k], v) for k, v in psd.items())
 
 
+@pytest.mark.slow
 def test_bf16_autocast_keeps_the_loss_in_float32(tiny_sd):
     m = tiny_model(tiny_sd)
     cur, fut, nc, nf = frames(2, 224, 224, seed=10)
@@ -491,6 +503,7 @@ def test_init_encoder_from_timm_layout_regenerates_the_table(tmp_path):
                             init_encoder=no_pos)
 
 
+@pytest.mark.slow
 def test_registry_name_fetches_the_full_file_from_the_hub(tmp_path, tiny_sd):
     """A registry name downloads only ``stp_vitb.pth`` (the file with decoders)."""
     from tests.kit.hubserver import STP_REPO, FakeHub, run_hf_client

@@ -38,6 +38,7 @@ def step_losses(run: Path) -> dict:
     return {r["step"]: (r["loss"], r["loss_current"], r["loss_future"], r["lr"]) for r in steps}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [0, 2])
 def test_resume_continues_the_same_loss_trajectory(demos, tmp_path, workers):
     """10 steps straight vs 5 + resume + 5: per-step losses and final weights are equal.
@@ -90,6 +91,7 @@ def _run_cli(args, **kw):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
+@pytest.mark.slow
 def test_killed_run_resumes_from_its_last_checkpoint_without_corrupt_files(demos, tmp_path):
     run = tmp_path / "run"
     common = ["--arch", "tiny", "--input-size", str(SIZE), "--batch-size", "2", "--interval", "4",
