@@ -172,8 +172,9 @@ def _meta_config(meta: Mapping[str, str], key: str, cls: Any, path: Path) -> Any
     if not isinstance(value, dict):
         return None
     try:
+        _check_fields(value, cls)
         return cls.from_dict(value)
-    except (TypeError, ValueError) as e:
+    except (TypeError, ValueError, ZeroDivisionError) as e:
         raise CheckpointError(f"{path}: its '{key}' metadata is invalid ({e}); re-convert it with stp-hub convert") from None
 
 

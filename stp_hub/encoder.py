@@ -180,6 +180,8 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
             hint = " (channels-last? use x.permute(0, 3, 1, 2))" if x.shape[-1] == 3 else ""
             raise InvalidInputError(f"expected 3 input channels (RGB) in dim 1, got shape {tuple(x.shape)}{hint}; "
                              "enc.extract(...) converts grayscale/RGBA")
+        if x.layout != torch.strided:
+            raise InvalidInputError(f"expected a dense tensor, got layout {x.layout}: pass x.to_dense()")
         if x.dtype not in FLOAT_DTYPES:
             raise InvalidInputError(f"expected a normalised float tensor, got dtype {x.dtype}; "
                              "pass uint8 images to enc.extract(...), which normalises them")

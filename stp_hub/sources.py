@@ -155,6 +155,9 @@ def _existing_path(spec: str) -> Optional[Source]:
     path = Path(spec).expanduser()
     if path.is_dir():
         return FolderSource(path)
-    if path.exists():
+    if path.is_file():
         return FileSource(path)
+    if path.exists():  # reading (or hashing) a device or FIFO would never end
+        raise InvalidSourceError(f"{spec} is not a regular file (a device, FIFO or socket): pass a weight file or "
+                                 "a folder written by save_pretrained")
     return None

@@ -61,6 +61,8 @@ def _array_to_tensor(x: Union[np.ndarray, torch.Tensor]) -> torch.Tensor:
         raise _dtype_error(x.dtype)
     if x.device.type == "meta":
         raise InvalidInputError("a meta tensor holds no pixels: pass a tensor on the CPU or a GPU")
+    if x.layout != torch.strided:
+        raise InvalidInputError(f"images must be dense tensors, got layout {x.layout}: pass x.to_dense()")
     if x.dtype == torch.uint8 or x.dtype in FLOAT_DTYPES:
         return x.detach()
     raise _dtype_error(x.dtype)

@@ -243,3 +243,13 @@ def test_odd_tensors_refused(call, builtin, tiny_enc):
     with pytest.raises(builtin) as e, torch.no_grad():
         call(tiny_enc)
     assert_library_error(e, builtin)
+
+
+@pytest.mark.parametrize("call", [
+    case("sparse_extract", lambda enc: enc.extract(torch.zeros(1, 3, 8, 8).to_sparse()), expect="InvalidInputError: to_dense()"),
+    case("sparse_forward", lambda enc: enc(torch.zeros(1, 3, 224, 224).to_sparse()), expect="InvalidInputError: to_dense()"),
+])
+def test_sparse_tensors_refused(call, tiny_enc):
+    with pytest.raises(ValueError) as e, torch.no_grad():
+        call(tiny_enc)
+    assert_library_error(e, ValueError, ["to_dense"])

@@ -375,3 +375,32 @@ def test_convert_onto_a_file(tmp_path, tiny_model_dir):
         convert(tiny_model_dir, f)
     assert_library_error(e, FileExistsError, ["taken"])
     assert f.read_text() == "mine"
+
+
+@pytest.mark.parametrize("target", [case("dev_zero", "/dev/zero", expect="InvalidSourceError at once (never hashes an endless device)"),
+                                    case("fifo", "FIFO", expect="InvalidSourceError at once (never blocks on a FIFO)")])
+def test_a_device_or_fifo_is_not_a_checkpoint(target, tmp_path):
+    import time
+
+    if target == "FIFO":
+        target = tmp_path / "weights.pth"
+        os.mkfifo(target)
+    if not os.path.exists(target):
+        pytest.skip(f"{target} does not exist here")
+    t0 = time.monotonic()
+    with pytest.raises(ValueError) as e:
+        _load(target, arch=tiny_arch())
+    assert_library_error(e, ValueError, [str(target), "regular file"])
+    assert time.monotonic() - t0 < 5
+
+
+@pytest.mark.parametrize("arch_value", [
+    case("depth_str", {**TINY_ARCH_KW, "depth": "two"}, expect="CheckpointError naming the arch metadata (no raw TypeError)"),
+    case("heads_zero", {**TINY_ARCH_KW, "num_heads": 0}, expect="CheckpointError naming the arch metadata (no ZeroDivisionError)"),
+    case("width_float", {**TINY_ARCH_KW, "embed_dim": 64.5}, expect="CheckpointError naming the arch metadata"),
+])
+def test_safetensors_invalid_arch_metadata_is_refused(arch_value, tmp_path):
+    p = write_safetensors(tmp_path / "a.safetensors", tiny_sd(), metadata={"arch": json.dumps(arch_value)})
+    with pytest.raises(ValueError) as e:
+        _load(p)
+    assert_library_error(e, ValueError, ["a.safetensors", "arch"])
