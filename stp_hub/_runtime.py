@@ -14,11 +14,13 @@ from typing import (
     Dict,
     Generic,
     Iterator,
+    Literal,
     Optional,
     Sequence,
     Tuple,
     TypeVar,
     Union,
+    overload,
 )
 
 import torch
@@ -173,6 +175,12 @@ def check_device(spec: Union[str, torch.device, None]) -> Optional[torch.device]
     elif dev.type != "cpu":
         raise DeviceUnavailableError(f"device {str(spec)!r}: stp_hub runs on cpu, cuda or mps, not {dev.type}")
     return dev
+
+
+@overload
+def positive_int(value: Any, name: str, *, allow_none: Literal[False] = False) -> int: ...
+@overload
+def positive_int(value: Any, name: str, *, allow_none: bool) -> Optional[int]: ...
 
 
 def positive_int(value: Any, name: str, *, allow_none: bool = False) -> Optional[int]:
