@@ -65,6 +65,9 @@ def open_image(path: PathLike) -> Any:
     where = os.fspath(path)
     if not os.path.lexists(where):
         raise ImageNotFoundError(f"cannot read image {where}: no such file")
+    if not os.path.isfile(where):  # a folder, or a FIFO/device that would block or never end
+        kind = "a folder" if os.path.isdir(where) else "not a regular file"
+        raise ImageReadError(f"cannot read image {where}: it is {kind}")
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("error", Image.DecompressionBombWarning)  # refused, not decoded

@@ -175,3 +175,19 @@ def test_cli_extract_of_a_bad_image_is_one_line_and_writes_nothing(name, make, n
     assert_one_line_error(rc, err, "stp-hub", needles)
     assert not out.exists() and not Path(str(out) + ".json").exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []
+
+
+def test_fifo_named_like_an_image_is_an_error_not_a_hang(tmp_path):
+    """ImageReadError at once: a FIFO would block the reader forever."""
+    import os
+    import time
+
+    from stp_hub.transforms import load_image
+
+    fifo = tmp_path / "cam.png"
+    os.mkfifo(fifo)
+    t0 = time.monotonic()
+    with pytest.raises(ValueError) as e:
+        load_image(fifo)
+    assert_library_error(e, ValueError, ["cam.png", "regular file"])
+    assert time.monotonic() - t0 < 5
