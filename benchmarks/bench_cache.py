@@ -28,6 +28,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from _common import at_least, finish, goals_line, load_average  # noqa: E402
+
 from stp_hub import load_stp  # noqa: E402
 from stp_hub.adapters import FeatureCache  # noqa: E402
 
