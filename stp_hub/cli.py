@@ -353,8 +353,9 @@ def run_main(prog: str, func: Any, args: argparse.Namespace, *, interrupted: str
     import signal
     import threading
 
+    previous = None
     if threading.current_thread() is threading.main_thread():
-        signal.signal(signal.SIGTERM, _on_sigterm)
+        previous = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(func(args) or 0)
     except KeyboardInterrupt:
@@ -373,6 +374,9 @@ def run_main(prog: str, func: Any, args: argparse.Namespace, *, interrupted: str
                    "STP_HUB_DEBUG=1 shows the traceback)")
         print(f"{prog}: error: {msg}", file=sys.stderr)
         return handled_code if isinstance(e, handled) else error_code
+    finally:  # main() called in-process (tests, notebooks) must not keep our handler
+        if previous is not None:
+            signal.signal(signal.SIGTERM, previous)
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:

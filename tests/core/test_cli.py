@@ -262,3 +262,21 @@ def test_convert_then_load_is_bit_identical(work):
     again = run(work, "convert", work["ckpt"], dst)
     assert_one_line_error(again, "converted exists and is not empty", "--force")
     assert (dst / "model.safetensors").read_bytes() == before
+
+
+def test_in_process_main_restores_the_sigterm_handler():
+    """The CLI turns SIGTERM into a clean exit while it runs; called in-process (tests, notebooks) it
+    must hand the caller's handler back, or SIGTERM would later raise inside unrelated code."""
+    import signal
+
+    from stp_hub.cli import main as cli_main
+
+    def mine(signum, frame):  # pragma: no cover - never delivered
+        pass
+
+    before = signal.signal(signal.SIGTERM, mine)
+    try:
+        assert cli_main(["list"]) == 0
+        assert signal.getsignal(signal.SIGTERM) is mine
+    finally:
+        signal.signal(signal.SIGTERM, before)
