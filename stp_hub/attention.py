@@ -21,6 +21,8 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from .errors import InvalidInputError
+
 __all__ = ["last_block_attention", "cls_attention", "overlay", "attention_picture"]
 
 #: The paper's highlight colour ("the intensity of the yellow light").
@@ -71,10 +73,10 @@ def _as_rgb_array(image: Any) -> np.ndarray:
     if arr.ndim == 3 and arr.shape[0] == 3 and arr.shape[-1] != 3:
         arr = arr.transpose(1, 2, 0)
     if arr.ndim != 3 or arr.shape[-1] != 3:
-        raise ValueError(f"overlay expects an RGB image (PIL, or HWC/CHW array), got shape {arr.shape}")
+        raise InvalidInputError(f"overlay expects an RGB image (PIL, or HWC/CHW array), got shape {arr.shape}")
     if arr.dtype != np.uint8:
         if arr.max() > 1.0 + 1e-3:
-            raise ValueError("float images must be in [0, 1] (or pass uint8 0-255)")
+            raise InvalidInputError("float images must be in [0, 1] (or pass uint8 0-255)")
         arr = np.clip(np.round(arr * 255.0), 0, 255).astype(np.uint8)
     return arr
 
@@ -90,11 +92,11 @@ def overlay(image: Any, attn: Union[torch.Tensor, np.ndarray], *, alpha: float =
     from PIL import Image
 
     if not 0.0 <= alpha <= 1.0:
-        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+        raise InvalidInputError(f"alpha must be in [0, 1], got {alpha}")
     rgb = _as_rgb_array(image)
     a = torch.as_tensor(np.asarray(attn) if not isinstance(attn, torch.Tensor) else attn).detach().float().cpu()
     if a.ndim != 2:
-        raise ValueError(f"overlay expects one (h, w) attention map, got shape {tuple(a.shape)}; "
+        raise InvalidInputError(f"overlay expects one (h, w) attention map, got shape {tuple(a.shape)}; "
                          "pass cls_attention(enc, x)[i]")
     up = F.interpolate(a[None, None], size=rgb.shape[:2], mode="bilinear", align_corners=False)[0, 0]
     lo, hi = up.min(), up.max()

@@ -18,7 +18,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
 
-from .errors import CheckpointError
+from .errors import CheckpointError, InvalidInputError
 from .layout import (
     describe_problems,
     encoder_layout,
@@ -130,7 +130,7 @@ def _read_safetensors_cast(path: Path, dtype: torch.dtype) -> Dict[str, torch.Te
             f.seek(base + start)
             # ndarray is a buffer; numpy's stubs declare __buffer__ only on Python >= 3.12
             if end > start and f.readinto(raw.numpy()) != end - start:  # type: ignore[arg-type]
-                raise ValueError(f"tensor {name!r} runs past the end of the file")
+                raise InvalidInputError(f"tensor {name!r} runs past the end of the file")
             t = raw.view(_ST_DTYPES[info["dtype"]]).reshape(info["shape"])
             if t.is_floating_point() and name.rsplit(".", 1)[-1] not in FIXED_FP32_TENSORS:
                 t = t.to(dtype)  # a new tensor: the float32 bytes are freed right away
@@ -293,7 +293,7 @@ def _check_fields(value: Mapping[str, Any], cls: Any) -> None:
     fields = {f.name: f for f in dataclasses.fields(cls)}
     unknown = sorted(set(value) - set(fields))
     if unknown:
-        raise ValueError(f"unknown field(s) {unknown}; known: {sorted(fields)}")
+        raise InvalidInputError(f"unknown field(s) {unknown}; known: {sorted(fields)}")
     for name, v in value.items():
         default = fields[name].default
         if isinstance(default, bool):
@@ -305,7 +305,7 @@ def _check_fields(value: Mapping[str, Any], cls: Any) -> None:
         else:
             ok = True
         if not ok:
-            raise ValueError(f"field '{name}' is {v!r}, expected a positive {type(default).__name__}")
+            raise InvalidInputError(f"field '{name}' is {v!r}, expected a positive {type(default).__name__}")
 
 
 def _config_entry(stp: Mapping[str, Any], key: str, cls: Any, config: Path) -> Any:

@@ -81,3 +81,7 @@ class MissingFileError(STPHubError, FileNotFoundError):
 
 class OutputWriteError(STPHubError, OSError):
     """Writing an output failed part-way (a full disk, a quota, a file-size limit); nothing was replaced."""
+
+
+class UsageError(STPHubError, RuntimeError):
+    """An object used out of order (e.g. ``step()`` before ``reset()``), or a state no input can fix."""

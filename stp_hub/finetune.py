@@ -24,6 +24,7 @@ from typing import Any, Dict, Iterable, List, Optional, Tuple, cast
 
 from torch import nn
 
+from .errors import InvalidInputError, InvalidInputTypeError
 from .optim import param_groups as _param_groups
 
 __all__ = ["layer_id", "param_groups", "set_drop_path"]
@@ -53,17 +54,17 @@ def param_groups(enc: nn.Module, lr: float, layer_decay: float = 0.75, weight_de
     ``no_weight_decay`` defaults to the model's ``no_weight_decay()`` (the tokens).
     """
     if not 0.0 < layer_decay <= 1.0:
-        raise ValueError(f"layer_decay must be in (0, 1], got {layer_decay}")
+        raise InvalidInputError(f"layer_decay must be in (0, 1], got {layer_decay}")
     if lr <= 0:
-        raise ValueError(f"lr must be > 0, got {lr}")
+        raise InvalidInputError(f"lr must be > 0, got {lr}")
     blocks = getattr(enc, "blocks", None)
     if blocks is None:
-        raise TypeError(f"param_groups expects a ViT with .blocks (an STPEncoder), got {type(enc).__name__}")
+        raise InvalidInputTypeError(f"param_groups expects a ViT with .blocks (an STPEncoder), got {type(enc).__name__}")
     depth = len(blocks)
     groups = _param_groups(enc, weight_decay, lr=lr, layer_decay=layer_decay, layer_of=lambda n: layer_id(n, depth),
                            num_layers=depth + 1, no_weight_decay=no_weight_decay, decay_first=False)
     if not groups:
-        raise ValueError("the encoder has no trainable parameters (it is frozen, as load_stp returns it): "
+        raise InvalidInputError("the encoder has no trainable parameters (it is frozen, as load_stp returns it): "
                          "call enc.unfreeze() before building fine-tuning parameter groups")
     return groups
 
@@ -77,7 +78,7 @@ def set_drop_path(enc: nn.Module, rate: float) -> nn.Module:
     from .vit import DropPath, drop_path_rates
 
     if not 0.0 <= rate < 1.0:
-        raise ValueError(f"drop path rate must be in [0, 1), got {rate}")
+        raise InvalidInputError(f"drop path rate must be in [0, 1), got {rate}")
     blocks = list(cast(Iterable[nn.Module], enc.blocks))  # nn.Module attributes type as Tensor | Module
     rates = drop_path_rates(rate, len(blocks))
     for blk, r in zip(blocks, rates):

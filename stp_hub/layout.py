@@ -10,6 +10,7 @@ from typing import Dict, Iterable, List, Mapping, Optional, Sequence, Tuple
 import numpy as np
 import torch
 
+from .errors import InvalidInputError
 from .registry import ArchConfig, DecoderConfig
 
 Shape = Tuple[int, ...]
@@ -36,7 +37,7 @@ def sincos_pos_table(grid_h: int, grid_w: int, dim: int, cls_token: bool = True)
     computed in float64 and cast once, so a table for any grid extends the 14x14 one exactly.
     """
     if dim % 4:
-        raise ValueError(f"the 2-D sin-cos table needs a width divisible by 4, got {dim}")
+        raise InvalidInputError(f"the 2-D sin-cos table needs a width divisible by 4, got {dim}")
     ii, jj = np.meshgrid(np.arange(grid_h), np.arange(grid_w), indexing="ij")
     table = np.concatenate([sincos_1d(jj, dim // 2), sincos_1d(ii, dim // 2)], axis=1)
     if cls_token:
@@ -200,7 +201,7 @@ def infer_arch(sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None,
         same = [v.arch.num_heads for v in _VARIANTS.values()
                 if (v.arch.embed_dim, v.arch.depth, v.arch.patch_size) == (d, depth, p)]
         if not same and not guess_heads:
-            raise ValueError(f"the head count of a {d}-wide, {depth}-deep ViT is not recorded in the file and no "
+            raise InvalidInputError(f"the head count of a {d}-wide, {depth}-deep ViT is not recorded in the file and no "
                              f"registered variant has this shape: pass arch=ArchConfig(embed_dim={d}, depth={depth}, "
                              f"patch_size={p}, num_heads=N)")
         num_heads = same[0] if same else max(1, d // 64)

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Any, Dict, Iterator, Mapping, Optional, Union
 
 from ._atomic import atomic_path, atomic_write_bytes
+from .errors import InvalidInputError
 
 logger = logging.getLogger(__name__)
 
@@ -83,11 +84,11 @@ def verify_file(path: Path, record: Dict[str, Any]) -> bool:
     re-hash passed), so the caller can save it. The one verification rule of every cache.
     """
     if path.stat().st_size != record.get("size"):
-        raise ValueError("its size changed")
+        raise InvalidInputError("its size changed")
     if not full_verification() and record.get("verified_stat") == stat_key(path):
         return False
     if sha256_file(path) != record.get("sha256"):
-        raise ValueError("its content hash changed")
+        raise InvalidInputError("its content hash changed")
     changed = record.get("verified_stat") != stat_key(path)
     record["verified_stat"] = stat_key(path)
     return changed
@@ -115,7 +116,7 @@ class ContentStore:
     def slot(self, identity: str, name: str) -> Path:
         """Where a file of the entry is written; it is served only after :meth:`commit`."""
         if not name or "/" in name or "\\" in name or name in (".", "..", self.MANIFEST):
-            raise ValueError(f"invalid entry file name {name!r}")
+            raise InvalidInputError(f"invalid entry file name {name!r}")
         return self.entry_dir(identity) / name
 
     def meta(self, identity: str) -> Optional[Dict[str, Any]]:

@@ -45,6 +45,8 @@ import os
 from functools import partial
 from typing import Any, Dict, Optional, Tuple
 
+from .errors import InvalidInputError, InvalidInputTypeError
+
 try:
     from timm.models import build_model_with_cfg, generate_default_cfgs, register_model
 except ModuleNotFoundError as e:  # timm is the optional [timm] extra
@@ -93,7 +95,7 @@ _SUPPORTED_POOL = ("token", None)
 def _weights_source(cfg: Any, variant: ModelVariant) -> Tuple[Source, Dict[str, Any]]:
     """What to hand the loading pipeline for a resolved pretrained cfg: ``(source, kwargs)``."""
     if cfg.url or cfg.state_dict:
-        raise ValueError(f"{variant.timm_name}: pretrained_cfg 'url'/'state_dict' are not supported; give a local "
+        raise InvalidInputError(f"{variant.timm_name}: pretrained_cfg 'url'/'state_dict' are not supported; give a local "
                          "checkpoint with pretrained_cfg_overlay=dict(file='/path/to/stp_vitb_encoder.pth')")
     if cfg.file:
         return parse_source(os.fspath(cfg.file)), {}
@@ -104,7 +106,7 @@ def _weights_source(cfg: Any, variant: ModelVariant) -> Tuple[Source, Dict[str, 
     repo, _, revision = str(cfg.hf_hub_id).partition("@")
     published = variant.source.filenames if variant.source else ()
     if cfg.hf_hub_filename and cfg.hf_hub_filename not in published:
-        raise ValueError(f"{variant.timm_name}: hf_hub_filename {cfg.hf_hub_filename!r} is not one of the published "
+        raise InvalidInputError(f"{variant.timm_name}: hf_hub_filename {cfg.hf_hub_filename!r} is not one of the published "
                          f"files {list(published)}; download it and pass pretrained_cfg_overlay=dict(file=path)")
     kwargs: Dict[str, Any] = {"revision": revision or None}
     if variant.source is None or repo != variant.source.repo_id:
@@ -136,24 +138,24 @@ def _build(timm_name: str, pretrained: bool, cfg: Any, cache_dir: Any, *, num_cl
 
     variant = get_variant(TIMM_TO_VARIANT[timm_name])
     if kwargs:
-        raise TypeError(f"{timm_name}() got unsupported arguments {sorted(kwargs)}; supported: num_classes, frozen, "
+        raise InvalidInputTypeError(f"{timm_name}() got unsupported arguments {sorted(kwargs)}; supported: num_classes, frozen, "
                         "drop_rate, drop_path_rate, global_pool='token', features_only, out_indices, device, dtype, "
                         "cache_dir")
     if global_pool not in _SUPPORTED_POOL:
-        raise ValueError(f"{timm_name}: global_pool={global_pool!r} is not supported; STP's feature is the [CLS] "
+        raise InvalidInputError(f"{timm_name}: global_pool={global_pool!r} is not supported; STP's feature is the [CLS] "
                          "token ('token'); use forward_tokens / forward_feature_map for other poolings")
     if in_chans != 3:
-        raise ValueError(f"{timm_name}: in_chans must be 3 (RGB), got {in_chans}")
+        raise InvalidInputError(f"{timm_name}: in_chans must be 3 (RGB), got {in_chans}")
     if not dynamic_img_size:
-        raise ValueError(f"{timm_name}: STP encoders always accept any image size that is a multiple of "
+        raise InvalidInputError(f"{timm_name}: STP encoders always accept any image size that is a multiple of "
                          f"{variant.arch.patch_size} (the sin-cos table is regenerated); dynamic_img_size=False "
                          "is not supported")
     if img_size is not None and tuple(img_size if isinstance(img_size, (tuple, list)) else (img_size,) * 2) != (
             variant.arch.img_size,) * 2:
-        raise ValueError(f"{timm_name}: img_size is fixed at {variant.arch.img_size} (the stored table's grid); "
+        raise InvalidInputError(f"{timm_name}: img_size is fixed at {variant.arch.img_size} (the stored table's grid); "
                          f"inputs of any multiple of {variant.arch.patch_size} work at run time without it")
     if num_classes < 0:
-        raise ValueError(f"num_classes must be >= 0, got {num_classes}")
+        raise InvalidInputError(f"num_classes must be >= 0, got {num_classes}")
 
     if pretrained:
         source, load_kwargs = _weights_source(cfg, variant)
@@ -161,7 +163,7 @@ def _build(timm_name: str, pretrained: bool, cfg: Any, cache_dir: Any, *, num_cl
         # hf-hub:/local-dir: name a saved model whose own config holds the architecture (its
         # "architecture" key only picks this entry point); a named architecture must match.
         if w.arch != variant.arch and cfg.source not in ("hf-hub", "local-dir"):
-            raise ValueError(f"{timm_name} is {variant.name} ({variant.arch}), but the weights at {source} are "
+            raise InvalidInputError(f"{timm_name} is {variant.name} ({variant.arch}), but the weights at {source} are "
                              f"{w.arch}; use the matching timm name or stp_hub.load_stp({str(source)!r})")
         enc = build_encoder(w.arch, w.state_dict, data_config=w.data_config, name=w.name)
         enc.source_info = w.source_info

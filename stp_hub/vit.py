@@ -26,6 +26,8 @@ import torch.nn.functional as F
 from torch import nn
 from torch.utils.checkpoint import checkpoint
 
+from .errors import InvalidInputError
+
 __all__ = ["DropPath", "PatchEmbed", "Attention", "Mlp", "Block", "VisionTransformer", "drop_path_rates", "take_indices"]
 
 
@@ -80,7 +82,7 @@ class PatchEmbed(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h, w = x.shape[-2:]
         if h % self.patch_size[0] or w % self.patch_size[1]:
-            raise ValueError(f"input {h}x{w} is not a multiple of the patch size {self.patch_size[0]}")
+            raise InvalidInputError(f"input {h}x{w} is not a multiple of the patch size {self.patch_size[0]}")
         return self.norm(self.proj(x).permute(0, 2, 3, 1))
 
 
@@ -95,7 +97,7 @@ class Attention(nn.Module):
                  proj_drop: float = 0.0) -> None:
         super().__init__()
         if dim % num_heads:
-            raise ValueError(f"embed dim {dim} is not divisible by {num_heads} heads")
+            raise InvalidInputError(f"embed dim {dim} is not divisible by {num_heads} heads")
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
         self.attn_dim = dim
@@ -171,13 +173,13 @@ def take_indices(num_blocks: int, indices: Union[int, Sequence[int], None]) -> T
         picked = list(range(num_blocks))
     elif isinstance(indices, int):
         if not 0 < indices <= num_blocks:
-            raise ValueError(f"indices={indices}: ask for the last 1..{num_blocks} blocks")
+            raise InvalidInputError(f"indices={indices}: ask for the last 1..{num_blocks} blocks")
         picked = list(range(num_blocks - indices, num_blocks))
     else:
         picked = [num_blocks + i if i < 0 else i for i in indices]
         bad = [i for i, j in zip(indices, picked) if not 0 <= j < num_blocks]
         if bad:
-            raise ValueError(f"block indices {bad} are out of range for {num_blocks} blocks")
+            raise InvalidInputError(f"block indices {bad} are out of range for {num_blocks} blocks")
     return picked, max(picked)
 
 
@@ -265,7 +267,7 @@ class VisionTransformer(nn.Module):
     def reset_classifier(self, num_classes: int, global_pool: Optional[str] = None) -> None:
         """A new ``Linear(embed_dim, num_classes)`` head on the [CLS] token (``0``: no head)."""
         if global_pool not in (None, "token"):
-            raise ValueError(f"global_pool={global_pool!r} is not supported: STP's feature is the [CLS] token")
+            raise InvalidInputError(f"global_pool={global_pool!r} is not supported: STP's feature is the [CLS] token")
         ref = self.cls_token
         self.num_classes = num_classes
         self.head = (nn.Linear(self.embed_dim, num_classes, device=ref.device, dtype=ref.dtype)
@@ -277,7 +279,7 @@ class VisionTransformer(nn.Module):
         """NHWC patches -> ``[CLS] + patches`` tokens with the position table added."""
         b, gh, gw, c = x.shape
         if (gh, gw) != self.patch_embed.grid_size:
-            raise ValueError(f"a learned table is for a {self.patch_embed.grid_size} grid, got {gh}x{gw}")
+            raise InvalidInputError(f"a learned table is for a {self.patch_embed.grid_size} grid, got {gh}x{gw}")
         x = torch.cat([self.cls_token.expand(b, -1, -1), x.reshape(b, gh * gw, c)], dim=1)
         return self.pos_drop(x + self.pos_embed)
 
@@ -315,7 +317,7 @@ class VisionTransformer(nn.Module):
         keys (``image_features``, ``image_intermediates``, ``image_intermediates_prefix``).
         """
         if output_fmt not in ("NCHW", "NLC"):
-            raise ValueError(f"output_fmt must be 'NCHW' or 'NLC', got {output_fmt!r}")
+            raise InvalidInputError(f"output_fmt must be 'NCHW' or 'NLC', got {output_fmt!r}")
         picked, last = take_indices(len(self.blocks), indices)
         b, _, height, width = x.shape
         x = self.norm_pre(self.patch_drop(self._pos_embed(self.patch_embed(x))))

@@ -63,6 +63,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..errors import InvalidInputError, InvalidInputTypeError
 from ..inference.extractor import FeatureExtractor
 from ..registry import IMAGENET_MEAN, IMAGENET_STD
 
@@ -94,16 +95,16 @@ class STPBackbone(nn.Module):
                  pool: int = 1, key: str = "feature_map") -> None:
         super().__init__()
         if not hasattr(encoder, "forward_feature_map"):
-            raise TypeError(f"STPBackbone wraps an STPEncoder (from stp_hub.load_stp), got {type(encoder).__name__}")
+            raise InvalidInputTypeError(f"STPBackbone wraps an STPEncoder (from stp_hub.load_stp), got {type(encoder).__name__}")
         if (input_mean is None) != (input_std is None):
-            raise ValueError("give both input_mean and input_std (how inputs are normalised), or neither "
+            raise InvalidInputError("give both input_mean and input_std (how inputs are normalised), or neither "
                              "(inputs in [0, 1])")
         if pool < 1:
-            raise ValueError(f"pool must be >= 1, got {pool}")
+            raise InvalidInputError(f"pool must be >= 1, got {pool}")
         if resize is not None:
             p = encoder.patch_size
             if len(resize) != 2 or any(int(s) <= 0 or int(s) % p for s in resize):
-                raise ValueError(f"resize must be (h, w), both multiples of the patch size {p}; got {resize}")
+                raise InvalidInputError(f"resize must be (h, w), both multiples of the patch size {p}; got {resize}")
             resize = (int(resize[0]), int(resize[1]))
         self.encoder = encoder
         self.resize = resize
@@ -138,7 +139,7 @@ class STPBackbone(nn.Module):
 
     def forward(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
         if not isinstance(x, torch.Tensor) or x.ndim != 4:
-            raise ValueError(f"expected one camera's image batch (B, 3, H, W), got "
+            raise InvalidInputError(f"expected one camera's image batch (B, 3, H, W), got "
                              f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
         if self.renormalise:
             x = x.float() * self.scale.to(x.device) + self.shift.to(x.device)
@@ -146,7 +147,7 @@ class STPBackbone(nn.Module):
             x = F.interpolate(x.float(), size=self.resize, mode="bilinear", align_corners=False, antialias=True)
         p = self.encoder.patch_size
         if x.shape[-2] % p or x.shape[-1] % p:
-            raise ValueError(f"image size {x.shape[-2]}x{x.shape[-1]} is not a multiple of the patch size {p}: "
+            raise InvalidInputError(f"image size {x.shape[-2]}x{x.shape[-1]} is not a multiple of the patch size {p}: "
                              f"pass STPBackbone(..., resize=({max(p, round(x.shape[-2] / p) * p)}, "
                              f"{max(p, round(x.shape[-1] / p) * p)})) or resize the camera images")
         if self.extractor.model is not self.encoder:  # the encoder was swapped after construction
@@ -174,7 +175,7 @@ def swap_act_backbone(act_model: nn.Module, encoder: STPEncoder, **backbone_kwar
     """
     old = getattr(act_model, "encoder_img_feat_input_proj", None)
     if not hasattr(act_model, "backbone") or not isinstance(old, nn.Conv2d):
-        raise TypeError("expected an ACT model with .backbone and a 1x1 nn.Conv2d .encoder_img_feat_input_proj "
+        raise InvalidInputTypeError("expected an ACT model with .backbone and a 1x1 nn.Conv2d .encoder_img_feat_input_proj "
                         "(LeRobot's ACT, i.e. policy.model, built with image features)")
     backbone = STPBackbone(encoder, **backbone_kwargs)
     _check_act_cameras(act_model, backbone)

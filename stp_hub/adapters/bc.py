@@ -15,6 +15,8 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, List, Optional, Seque
 import torch
 from torch import nn
 
+from ..errors import InvalidInputError
+
 if TYPE_CHECKING:  # at run time it is imported where it is used (_fuser)
     from .observation import ObservationEncoder
 
@@ -33,11 +35,11 @@ class BatchNormMLP(nn.Module):
                  nonlinearity: str = "relu", dropout: float = 0.0, seed: Optional[int] = None) -> None:
         super().__init__()
         if input_dim < 1 or output_dim < 1:
-            raise ValueError(f"input_dim and output_dim must be >= 1, got {input_dim} and {output_dim}")
+            raise InvalidInputError(f"input_dim and output_dim must be >= 1, got {input_dim} and {output_dim}")
         if nonlinearity not in ("relu", "tanh"):
-            raise ValueError(f"nonlinearity must be 'relu' or 'tanh' (as in CortexBench), got {nonlinearity!r}")
+            raise InvalidInputError(f"nonlinearity must be 'relu' or 'tanh' (as in CortexBench), got {nonlinearity!r}")
         if not 0.0 <= dropout < 1.0:
-            raise ValueError(f"dropout must be in [0, 1), got {dropout}")
+            raise InvalidInputError(f"dropout must be in [0, 1), got {dropout}")
         self.input_dim, self.output_dim = int(input_dim), int(output_dim)
         self.hidden_sizes = tuple(int(h) for h in hidden_sizes)
         self.nonlinearity = nonlinearity
@@ -60,7 +62,7 @@ class BatchNormMLP(nn.Module):
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if x.ndim != 2 or x.shape[1] != self.input_dim:
-            raise ValueError(f"expected input of shape (B, {self.input_dim}), found {tuple(x.shape)}")
+            raise InvalidInputError(f"expected input of shape (B, {self.input_dim}), found {tuple(x.shape)}")
         out = self.input_batchnorm(x)
         for fc in self.fc_layers[:-1]:
             out = self._act(self.dropout(fc(out)))
@@ -145,11 +147,11 @@ def train_bc(policy: nn.Module, dataset: Any, epochs: int, *, fuse: FuseSpec = "
     from tqdm.auto import tqdm
 
     if epochs < 1:
-        raise ValueError(f"epochs must be >= 1, got {epochs}")
+        raise InvalidInputError(f"epochs must be >= 1, got {epochs}")
     if batch_size < 1:
-        raise ValueError(f"batch_size must be >= 1, got {batch_size}")
+        raise InvalidInputError(f"batch_size must be >= 1, got {batch_size}")
     if len(dataset) == 0:
-        raise ValueError("the dataset is empty")
+        raise InvalidInputError("the dataset is empty")
     if device is None:
         param = next(policy.parameters(), None)
         device = param.device if param is not None else torch.device("cpu")
@@ -159,12 +161,12 @@ def train_bc(policy: nn.Module, dataset: Any, epochs: int, *, fuse: FuseSpec = "
     x0 = fused(feats0, prop0)
     in_dim, out_dim = getattr(policy, "input_dim", None), getattr(policy, "output_dim", None)
     if in_dim is not None and x0.shape[1] != in_dim:
-        raise ValueError(f"the fused features have width {x0.shape[1]} but the policy expects {in_dim}: "
+        raise InvalidInputError(f"the fused features have width {x0.shape[1]} but the policy expects {in_dim}: "
                          "build the policy with input_dim=<ObservationEncoder>.output_dim")
     if out_dim is not None and act0.shape[1] != out_dim:
-        raise ValueError(f"the dataset's actions have width {act0.shape[1]} but the policy outputs {out_dim}")
+        raise InvalidInputError(f"the dataset's actions have width {act0.shape[1]} but the policy outputs {out_dim}")
     if act0.shape[1] == 0:
-        raise ValueError("the dataset has no actions to clone")
+        raise InvalidInputError("the dataset has no actions to clone")
 
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = optimizer or torch.optim.Adam(params, lr=lr)
@@ -188,7 +190,7 @@ def train_bc(policy: nn.Module, dataset: Any, epochs: int, *, fuse: FuseSpec = "
             total += loss.item() * feats.shape[0]
             count += feats.shape[0]
         if count == 0:
-            raise ValueError(f"no batch of at least 2 samples: the dataset has {len(dataset)} step(s)")
+            raise InvalidInputError(f"no batch of at least 2 samples: the dataset has {len(dataset)} step(s)")
         history.append(total / count)
         bar.set_postfix(loss=f"{history[-1]:.4g}", refresh=False)
     policy.eval()

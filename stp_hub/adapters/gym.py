@@ -29,6 +29,8 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..errors import InvalidInputError, InvalidInputTypeError, UsageError
+
 try:
     import gymnasium
     from gymnasium import spaces
@@ -80,38 +82,38 @@ def _is_image_box(space: Any) -> bool:
 
 def _image_box_layout(space: Any, name: str) -> bool:
     if not _is_image_box(space):
-        raise ValueError(f"{name} must be an image Box of shape (H, W, 3) or (3, H, W), found {space}")
+        raise InvalidInputError(f"{name} must be an image Box of shape (H, W, 3) or (3, H, W), found {space}")
     return space.shape[-1] == 3  # channels-last wins when both readings are possible (gym's convention)
 
 
 def _parse_space(space: Any, keys: KeysArg, proprio_key: Optional[str]) -> _Layout:
     if isinstance(space, spaces.Box):
         if keys is not None or proprio_key is not None:
-            raise ValueError(f"the observation space is a single Box {space}: it has no keys; "
+            raise InvalidInputError(f"the observation space is a single Box {space}: it has no keys; "
                              "leave keys and proprio_key unset (proprio needs a Dict observation)")
         return _Layout(None, (_image_box_layout(space, "the observation space"),), None, 0)
     if not isinstance(space, spaces.Dict):
-        raise TypeError(f"STPObservation expects a Box image or a Dict observation space, got {type(space).__name__}")
+        raise InvalidInputTypeError(f"STPObservation expects a Box image or a Dict observation space, got {type(space).__name__}")
     names = list(space.spaces)
     if isinstance(keys, str):
         keys = (keys,)
     if keys is None:
         keys = tuple(k for k in names if k != proprio_key and _is_image_box(space[k]))
         if not keys:
-            raise ValueError(f"no image entries in the Dict observation (keys {names}); pass keys=[...] naming them")
+            raise InvalidInputError(f"no image entries in the Dict observation (keys {names}); pass keys=[...] naming them")
     keys = tuple(keys)
     for k in keys + ((proprio_key,) if proprio_key is not None else ()):
         if k not in space.spaces:
-            raise ValueError(f"observation key {k!r} not found; the Dict observation has {names}")
+            raise InvalidInputError(f"observation key {k!r} not found; the Dict observation has {names}")
     if len(set(keys)) != len(keys) or proprio_key in keys:
-        raise ValueError(f"keys must be distinct image entries and proprio_key must not be one of them, "
+        raise InvalidInputError(f"keys must be distinct image entries and proprio_key must not be one of them, "
                          f"got keys={list(keys)}, proprio_key={proprio_key!r}")
     layout = tuple(_image_box_layout(space[k], f"observation[{k!r}]") for k in keys)
     pdim = 0
     if proprio_key is not None:
         ps = space[proprio_key]
         if not isinstance(ps, spaces.Box) or len(ps.shape) > 1:
-            raise ValueError(f"observation[{proprio_key!r}] must be a 1-D Box for proprio, found {ps}")
+            raise InvalidInputError(f"observation[{proprio_key!r}] must be a 1-D Box for proprio, found {ps}")
         pdim = int(np.prod(ps.shape)) if ps.shape else 1
     return _Layout(keys, layout, proprio_key, pdim)
 
@@ -122,9 +124,9 @@ def _obs_encoder(encoder: nn.Module, layout: _Layout, frames: Optional[int], fus
         for name, want, got in (("views", layout.views, encoder.views),
                                 ("proprio_dim", layout.proprio_dim, encoder.proprio_dim)):
             if want != got:
-                raise ValueError(f"the ObservationEncoder has {name}={got} but the observations give {want}")
+                raise InvalidInputError(f"the ObservationEncoder has {name}={got} but the observations give {want}")
         if frames is not None and frames != encoder.frames or fuse is not None and fuse != encoder.fuse:
-            raise ValueError(f"the ObservationEncoder already fixes frames={encoder.frames}, fuse={encoder.fuse!r}; "
+            raise InvalidInputError(f"the ObservationEncoder already fixes frames={encoder.frames}, fuse={encoder.fuse!r}; "
                              "do not pass other values")
         return encoder
     return ObservationEncoder(encoder, views=layout.views, frames=1 if frames is None else frames,
@@ -155,7 +157,7 @@ class _HistoryMixin:
         if not batched:
             imgs = imgs[None]
         if imgs.ndim != 5 or imgs.shape[2] != 3:
-            raise ValueError(f"expected image observations with 3 channels, got shape {tuple(imgs.shape)}")
+            raise InvalidInputError(f"expected image observations with 3 channels, got shape {tuple(imgs.shape)}")
         if rows is not None:
             imgs = imgs[torch.from_numpy(rows)]
         n, v = imgs.shape[:2]
@@ -184,7 +186,7 @@ class STPObservation(_HistoryMixin, gymnasium.ObservationWrapper):
                  proprio_key: Optional[str] = None, frames: Optional[int] = None, fuse: Optional[str] = None,
                  prenormalised: bool = False) -> None:
         if isinstance(env, VectorEnv):
-            raise TypeError("this is a vector environment: wrap it with STPVectorObservation(env, encoder, ...)")
+            raise InvalidInputTypeError("this is a vector environment: wrap it with STPVectorObservation(env, encoder, ...)")
         gymnasium.ObservationWrapper.__init__(self, env)
         self._layout = _parse_space(env.observation_space, keys, proprio_key)
         self.obs_encoder = _obs_encoder(encoder, self._layout, frames, fuse, prenormalised)
@@ -215,9 +217,9 @@ class STPVectorObservation(_HistoryMixin, VectorObservationWrapper):
                  proprio_key: Optional[str] = None, frames: Optional[int] = None, fuse: Optional[str] = None,
                  prenormalised: bool = False) -> None:
         if not isinstance(env, VectorEnv):
-            raise TypeError("this is a single environment: wrap it with STPObservation(env, encoder, ...)")
+            raise InvalidInputTypeError("this is a single environment: wrap it with STPObservation(env, encoder, ...)")
         if env.metadata.get("autoreset_mode") == gymnasium.vector.AutoresetMode.SAME_STEP:
-            raise ValueError("STPVectorObservation needs a vector env whose autoreset_mode is NEXT_STEP or DISABLED "
+            raise InvalidInputError("STPVectorObservation needs a vector env whose autoreset_mode is NEXT_STEP or DISABLED "
                              "(NEXT_STEP is gymnasium's default), but this one uses SAME_STEP (e.g. gym.make_vec('Meta-World/...') "
                              "defaults to it): build it with autoreset_mode=gymnasium.vector.AutoresetMode.NEXT_STEP, "
                              "e.g. gym.make_vec(..., vector_kwargs={'autoreset_mode': AutoresetMode.NEXT_STEP}) or "
@@ -258,7 +260,7 @@ class STPVectorObservation(_HistoryMixin, VectorObservationWrapper):
         """Restart the ``restart`` rows' histories, push a frame onto the ``advance`` rows' ones."""
         rows = restart | advance
         if self._history is None and not rows.all():
-            raise RuntimeError("call reset() before step()")
+            raise UsageError("call reset() before step()")
         if rows.any():
             feats, proprio = self._encode(obs, batched=True, rows=None if rows.all() else rows)
             idx = torch.from_numpy(np.flatnonzero(rows))

@@ -27,6 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..errors import InvalidInputError, InvalidInputTypeError
 from ..inference.extractor import FeatureExtractor
 
 FUSE_MODES = ("concat", "flare")
@@ -35,7 +36,7 @@ ArrayLike = Union[torch.Tensor, np.ndarray]
 
 def check_fuse(fuse: str) -> str:
     if fuse not in FUSE_MODES:
-        raise ValueError(f"fuse must be one of {FUSE_MODES}, got {fuse!r}")
+        raise InvalidInputError(f"fuse must be one of {FUSE_MODES}, got {fuse!r}")
     return fuse
 
 
@@ -47,7 +48,7 @@ def fuse_history(feats: torch.Tensor, fuse: str = "concat") -> torch.Tensor:
     """
     check_fuse(fuse)
     if feats.ndim < 2:
-        raise ValueError(f"expected features of shape (..., T, D), got shape {tuple(feats.shape)}")
+        raise InvalidInputError(f"expected features of shape (..., T, D), got shape {tuple(feats.shape)}")
     if fuse == "flare":
         feats = torch.cat([feats[..., 1:, :] - feats[..., :-1, :], feats[..., -1:, :]], dim=-2)
     return feats.flatten(-2)
@@ -63,7 +64,7 @@ def _as_tensor(x: ArrayLike, what: str) -> torch.Tensor:
         return torch.from_numpy(np.ascontiguousarray(x))
     if isinstance(x, torch.Tensor):
         return x
-    raise TypeError(f"{what} must be a torch.Tensor or numpy array, got {type(x).__name__}")
+    raise InvalidInputTypeError(f"{what} must be a torch.Tensor or numpy array, got {type(x).__name__}")
 
 
 def _shape(x: Any) -> tuple:
@@ -96,9 +97,9 @@ class ObservationEncoder(nn.Module):
         super().__init__()
         for name, v, lo in (("views", views, 1), ("frames", frames, 1), ("proprio_dim", proprio_dim, 0)):
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
-                raise ValueError(f"{name} must be an integer >= {lo}, got {v!r}")
+                raise InvalidInputError(f"{name} must be an integer >= {lo}, got {v!r}")
         if not hasattr(encoder, "data_config") or not hasattr(encoder, "embed_dim"):
-            raise TypeError(f"encoder must be an STPEncoder (with data_config and embed_dim), "
+            raise InvalidInputTypeError(f"encoder must be an STPEncoder (with data_config and embed_dim), "
                             f"got {type(encoder).__name__}; load one with stp_hub.load_stp(...)")
         self.encoder = encoder
         self.views, self.frames, self.proprio_dim = int(views), int(frames), int(proprio_dim)
@@ -130,7 +131,7 @@ class ObservationEncoder(nn.Module):
     # ------------------------------------------------------------------ pieces
     def _check_pixels(self, images: torch.Tensor) -> None:
         if self.prenormalised and not images.is_floating_point():
-            raise ValueError(f"prenormalised=True expects float images normalised with the encoder's "
+            raise InvalidInputError(f"prenormalised=True expects float images normalised with the encoder's "
                              f"mean/std, got dtype {images.dtype}; pass raw uint8 images with "
                              "prenormalised=False (the default)")
 
@@ -155,9 +156,9 @@ class ObservationEncoder(nn.Module):
         """[CLS] features ``(N, D)`` (float32) of ``(N, 3, H, W)`` images, in one encoder call."""
         x = _as_tensor(images, "images")
         if x.ndim != 4 or x.shape[1] != 3:
-            raise ValueError(f"expected images of shape (N, 3, H, W), got {_shape(x)}")
+            raise InvalidInputError(f"expected images of shape (N, 3, H, W), got {_shape(x)}")
         if x.shape[0] == 0:
-            raise ValueError("empty batch: expected at least one image")
+            raise InvalidInputError("empty batch: expected at least one image")
         self._check_pixels(x)
         try:
             # a frozen encoder runs without autograd (as torch.no_grad()); an unfrozen one is trained through
@@ -168,7 +169,7 @@ class ObservationEncoder(nn.Module):
                 raise
             raise hinted from None
         if feats.ndim != 2 or feats.shape[1] != self.feature_dim:
-            raise ValueError(f"the encoder returned shape {_shape(feats)}, expected (N, {self.feature_dim}) [CLS] features")
+            raise InvalidInputError(f"the encoder returned shape {_shape(feats)}, expected (N, {self.feature_dim}) [CLS] features")
         return feats.float()
 
     def fuse_features(self, feats: torch.Tensor, proprio: Optional[ArrayLike] = None) -> torch.Tensor:
@@ -180,7 +181,7 @@ class ObservationEncoder(nn.Module):
         feats = _as_tensor(feats, "features")
         want = (self.views, self.frames, self.feature_dim)
         if feats.ndim != 4 or tuple(feats.shape[1:]) != want:
-            raise ValueError(f"expected features of shape (B, V, T, D) = (B, {want[0]}, {want[1]}, {want[2]}), "
+            raise InvalidInputError(f"expected features of shape (B, V, T, D) = (B, {want[0]}, {want[1]}, {want[2]}), "
                              f"found {_shape(feats)}")
         b = feats.shape[0]
         out = fuse_history(feats.float(), self.fuse).reshape(b, -1)
@@ -192,19 +193,19 @@ class ObservationEncoder(nn.Module):
     def _check_proprio(self, proprio: Optional[ArrayLike], batch: int) -> Optional[torch.Tensor]:
         if proprio is None:
             if self.proprio_dim:
-                raise ValueError(f"proprio of shape (B, {self.proprio_dim}) is required (proprio_dim="
+                raise InvalidInputError(f"proprio of shape (B, {self.proprio_dim}) is required (proprio_dim="
                                  f"{self.proprio_dim}), got None")
             return None
         p = _as_tensor(proprio, "proprio")
         if p.ndim != 2:
-            raise ValueError(f"expected proprio of shape (B, P) = ({batch}, {self.proprio_dim}), found {_shape(p)}")
+            raise InvalidInputError(f"expected proprio of shape (B, P) = ({batch}, {self.proprio_dim}), found {_shape(p)}")
         if p.shape[1] != self.proprio_dim:
             fix = (" (this encoder was built with proprio_dim=0: pass proprio=None or build it with "
                    f"proprio_dim={p.shape[1]})") if self.proprio_dim == 0 else ""
-            raise ValueError(f"expected proprio width P = {self.proprio_dim}, found {p.shape[1]} "
+            raise InvalidInputError(f"expected proprio width P = {self.proprio_dim}, found {p.shape[1]} "
                              f"(shape {_shape(p)}){fix}")
         if p.shape[0] != batch:
-            raise ValueError(f"batch sizes differ: images/features have B = {batch}, proprio has {p.shape[0]}")
+            raise InvalidInputError(f"batch sizes differ: images/features have B = {batch}, proprio has {p.shape[0]}")
         return p if self.proprio_dim else None
 
     def check_images(self, images: ArrayLike) -> torch.Tensor:
@@ -217,17 +218,17 @@ class ObservationEncoder(nn.Module):
                 hint = " (one view and one frame per sample? use images[:, None, None])"
             elif x.ndim == 5:
                 hint = " (missing the views or frames axis? insert it with images[:, None] or images[:, :, None])"
-            raise ValueError(f"expected images of shape (B, V, T, 3, H, W) = (B, {v}, {t}, 3, H, W), "
+            raise InvalidInputError(f"expected images of shape (B, V, T, 3, H, W) = (B, {v}, {t}, 3, H, W), "
                              f"found {x.ndim}-D shape {_shape(x)}{hint}")
         if x.shape[1] != v:
-            raise ValueError(f"expected {v} view(s) in dim 1 (views={v}), found {x.shape[1]} (shape {_shape(x)})")
+            raise InvalidInputError(f"expected {v} view(s) in dim 1 (views={v}), found {x.shape[1]} (shape {_shape(x)})")
         if x.shape[2] != t:
-            raise ValueError(f"expected {t} frame(s) in dim 2 (frames={t}), found {x.shape[2]} (shape {_shape(x)})")
+            raise InvalidInputError(f"expected {t} frame(s) in dim 2 (frames={t}), found {x.shape[2]} (shape {_shape(x)})")
         if x.shape[3] != 3:
             hint = " (channels-last? use images.permute(0, 1, 2, 5, 3, 4))" if x.shape[-1] == 3 else ""
-            raise ValueError(f"expected 3 channels (RGB) in dim 3, found {x.shape[3]} (shape {_shape(x)}){hint}")
+            raise InvalidInputError(f"expected 3 channels (RGB) in dim 3, found {x.shape[3]} (shape {_shape(x)}){hint}")
         if x.shape[0] == 0:
-            raise ValueError("empty batch: expected at least one sample")
+            raise InvalidInputError("empty batch: expected at least one sample")
         return x
 
     def forward(self, images: ArrayLike, proprio: Optional[ArrayLike] = None) -> torch.Tensor:

@@ -11,6 +11,7 @@ import torch
 from torch import nn
 
 from .._runtime import tracing
+from ..errors import InvalidInputError
 from .fold import forward_features_uint8
 from .fused import in_row_chunks
 
@@ -27,7 +28,7 @@ def _eager(model: nn.Module, kind: str) -> Callable[..., torch.Tensor]:
         return vit.forward_features
     if kind == "uint8":
         return lambda x, *folded: forward_features_uint8(model, x, *folded)
-    raise ValueError(f"unknown feature kind {kind!r}")
+    raise InvalidInputError(f"unknown feature kind {kind!r}")
 
 
 class InferenceCompiler:

@@ -14,7 +14,7 @@ import torch
 from torch import nn
 
 from .._runtime import FLOAT_DTYPES, thread_limit
-from ..errors import InvalidInputError
+from ..errors import InvalidInputError, InvalidInputTypeError
 from ..transforms import ImageInput, Preprocessor, check_batch_size
 from .fold import FoldedPatchEmbed, can_fold, forward_features_uint8
 
@@ -57,7 +57,7 @@ class FeatureExtractor:
                  num_threads: Optional[int] = None, out_dtype: Optional[torch.dtype] = torch.float32,
                  out_device: DeviceLike = "cpu", normalised: bool = False) -> None:
         if not hasattr(model, "data_config"):
-            raise TypeError(f"FeatureExtractor needs an STPEncoder (with a data_config), got {type(model).__name__}; "
+            raise InvalidInputTypeError(f"FeatureExtractor needs an STPEncoder (with a data_config), got {type(model).__name__}; "
                             "load one with stp_hub.load_stp(...)")
         self.model = model
         self.output = _check_output(output)
@@ -101,7 +101,7 @@ class FeatureExtractor:
         if check is not None:
             return check(x)
         if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-            raise ValueError("normalised input must be a float tensor (N, 3, H, W) normalised with the "
+            raise InvalidInputError("normalised input must be a float tensor (N, 3, H, W) normalised with the "
                              "model's mean/std")
         return x.to(device=device, dtype=dtype)
 
@@ -128,7 +128,7 @@ class FeatureExtractor:
         odevice = self.out_device if out_device is _KEEP else (None if out_device is None
                                                                 else torch.device(out_device))
         if output != "cls" and not hasattr(self.model, "forward_tokens"):
-            raise TypeError(f"output={output!r} needs an STPEncoder (forward_tokens), got "
+            raise InvalidInputTypeError(f"output={output!r} needs an STPEncoder (forward_tokens), got "
                             f"{type(self.model).__name__}; use output='cls'")
         with_grad = self._wants_grad(images, grad)
         with thread_limit(threads), (nullcontext() if with_grad else torch.no_grad()):
@@ -210,7 +210,7 @@ def _has_hooks(model: nn.Module) -> bool:
 
 def _check_output(output: str) -> str:
     if output not in OUTPUTS:
-        raise ValueError(f"output must be one of {OUTPUTS}, got {output!r}")
+        raise InvalidInputError(f"output must be one of {OUTPUTS}, got {output!r}")
     return output
 
 

@@ -11,6 +11,7 @@ from typing import Optional, Sequence, Tuple
 
 import torch
 
+from ..errors import InvalidInputError
 from ..registry import IMAGENET_MEAN, IMAGENET_STD
 
 __all__ = ["sample_crop_box", "PairedTransform"]
@@ -65,13 +66,13 @@ class PairedTransform:
                  ratio: Tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0), hflip_p: float = 0.5,
                  mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> None:
         if int(size) < 1:
-            raise ValueError(f"size must be a positive number of pixels, got {size}.")
+            raise InvalidInputError(f"size must be a positive number of pixels, got {size}.")
         if not (0 < scale[0] <= scale[1] <= 1.0):
-            raise ValueError(f"scale must satisfy 0 < min <= max <= 1, got {scale}.")
+            raise InvalidInputError(f"scale must satisfy 0 < min <= max <= 1, got {scale}.")
         if not (0 < ratio[0] <= ratio[1]):
-            raise ValueError(f"ratio must satisfy 0 < min <= max, got {ratio}.")
+            raise InvalidInputError(f"ratio must satisfy 0 < min <= max, got {ratio}.")
         if not 0.0 <= hflip_p <= 1.0:
-            raise ValueError(f"hflip_p must be a probability, got {hflip_p}.")
+            raise InvalidInputError(f"hflip_p must be a probability, got {hflip_p}.")
         self.size = int(size)
         self.augment = bool(augment)
         self.scale = (float(scale[0]), float(scale[1]))
@@ -100,7 +101,7 @@ class PairedTransform:
         from torchvision.transforms.v2 import functional as F
 
         if frames.ndim != 4 or frames.shape[1] != 3 or frames.dtype != torch.uint8:
-            raise ValueError(
+            raise InvalidInputError(
                 f"expected uint8 frames of shape (N, 3, H, W), got {tuple(frames.shape)} "
                 f"{frames.dtype}."
             )

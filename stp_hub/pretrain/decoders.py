@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..errors import InvalidInputError
 from ..layout import Shape, full_layout
 from ..registry import ArchConfig, DecoderConfig
 from ..vit import Attention, Mlp
@@ -34,7 +35,7 @@ class CrossAttention(nn.Module):
     def __init__(self, dim: int, num_heads: int, qkv_bias: bool = True) -> None:
         super().__init__()
         if dim % num_heads:
-            raise ValueError(f"decoder width {dim} is not divisible by its {num_heads} heads")
+            raise InvalidInputError(f"decoder width {dim} is not divisible by its {num_heads} heads")
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
         self.q = nn.Linear(dim, dim, bias=qkv_bias)

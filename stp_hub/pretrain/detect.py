@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 from typing import Any, Optional, Sequence, Union
 
+from ..errors import InvalidInputError, MissingFileError
 from .pairs import PairDataset
 from .sources import (
     EPISODE_EXTENSIONS,
@@ -38,13 +39,13 @@ def _detect_source(path: str) -> str:
             return "demos"
         if low.endswith(VIDEO_EXTENSIONS):
             return "video"
-        raise ValueError(
+        raise InvalidInputError(
             f"cannot tell what kind of dataset {path} is: a file must be an EgoClip manifest "
             f"(.csv), an episode ({' '.join(EPISODE_EXTENSIONS)}) or a video "
             f"({' '.join(VIDEO_EXTENSIONS)})."
         )
     if not os.path.isdir(path):
-        raise FileNotFoundError(f"no such dataset file or folder: {path}")
+        raise MissingFileError(f"no such dataset file or folder: {path}")
     n_video = n_episode = n_image = 0
     for _, _dirnames, filenames in os.walk(path, followlinks=True):
         for f in filenames:
@@ -58,13 +59,13 @@ def _detect_source(path: str) -> str:
     if len(kinds) == 1:
         return kinds[0][0]
     if not kinds:
-        raise ValueError(
+        raise InvalidInputError(
             f"cannot tell what kind of dataset {path} is: it holds no videos "
             f"({' '.join(VIDEO_EXTENSIONS)}), episodes ({' '.join(EPISODE_EXTENSIONS)}) or "
             f"image frames ({' '.join(IMAGE_EXTENSIONS)}). For EgoClip pass the manifest .csv."
         )
     found = ", ".join(f"{n} {k} file(s)" for k, n in kinds)
-    raise ValueError(
+    raise InvalidInputError(
         f"cannot tell what kind of dataset {path} is: it holds {found}. Say which with "
         f"source='video'|'frames'|'demos' or a prefix such as 'video:{path}'."
     )
@@ -82,15 +83,15 @@ def build_dataset(spec: Union[PathLike, Sequence[PathLike]], *, source: Optional
     """
     if not isinstance(spec, (str, os.PathLike)):
         if source not in (None, "demos"):
-            raise ValueError(f"a list of files can only be a 'demos' source, not {source!r}.")
+            raise InvalidInputError(f"a list of files can only be a 'demos' source, not {source!r}.")
         return DemoEpisodeDataset(list(spec), **kwargs)
     path = os.fspath(spec)
     head, sep, tail = path.partition(":")
     if sep and head in _SOURCES:
         if source is not None and source != head:
-            raise ValueError(f"{path!r} names the source {head!r} but source={source!r} was passed.")
+            raise InvalidInputError(f"{path!r} names the source {head!r} but source={source!r} was passed.")
         source, path = head, tail
     kind = source or _detect_source(path)
     if kind not in _SOURCES:
-        raise ValueError(f"unknown source {kind!r}; choose one of {', '.join(_SOURCES)}.")
+        raise InvalidInputError(f"unknown source {kind!r}; choose one of {', '.join(_SOURCES)}.")
     return _SOURCES[kind](path, **kwargs)

@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any, Dict, Mapping, Optional, Tuple, Union
 
 import torch
 
-from ..errors import CheckpointError
+from ..errors import CheckpointError, OutputExistsError
 from ..registry import ArchConfig, DataConfig, DecoderConfig, is_registered, variant_for_arch
 from . import checkpointing as ckio
 
@@ -123,9 +123,9 @@ def export_encoder(source: PathLike, out_dir: PathLike, *, pth: Optional[PathLik
 
     out = Path(out_dir).expanduser()
     if out.exists() and (not out.is_dir() or any(out.iterdir())) and not overwrite:
-        raise FileExistsError(f"{out} exists and is not empty; choose another folder or pass --force")
+        raise OutputExistsError(f"{out} exists and is not empty; choose another folder or pass --force")
     if pth is not None and Path(pth).exists() and not overwrite:
-        raise FileExistsError(f"{pth} already exists; pass --force to overwrite it")
+        raise OutputExistsError(f"{pth} already exists; pass --force to overwrite it")
     model, info = load_model_from_checkpoint(source, arch=arch, decoder=decoder)
     a = model.arch
     enc_sd = {k: v.detach().to("cpu", torch.float32) for k, v in model.published_state_dict(encoder_only=True).items()}

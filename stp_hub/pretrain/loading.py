@@ -14,7 +14,7 @@ from typing import Any, Dict, Mapping, Optional, Tuple, Union
 import torch
 
 from ..checkpoints import Checkpoint, check_full_layout, read_checkpoint
-from ..errors import CheckpointError, NoPretrainedWeightsError
+from ..errors import CheckpointError, InvalidInputError, InvalidInputTypeError, NoPretrainedWeightsError
 from ..registry import FULL_FILE, ArchConfig, DecoderConfig, get_variant, resolve_source
 from ..sources import FileSource, FolderSource, HubRepoSource, RegistrySource, parse_source
 from .model import STPPretrainModel, _arch_hint
@@ -32,7 +32,7 @@ def _resolve_arch(arch: Union[str, ArchConfig]) -> Tuple[ArchConfig, Optional[De
     if isinstance(arch, str):
         v = get_variant(arch)
         return v.arch, v.decoder
-    raise TypeError(f"arch must be a registry name (e.g. 'vit-b16') or an ArchConfig, got {type(arch).__name__}")
+    raise InvalidInputTypeError(f"arch must be a registry name (e.g. 'vit-b16') or an ArchConfig, got {type(arch).__name__}")
 
 
 def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str, ArchConfig] = "vit-b16",
@@ -59,9 +59,9 @@ def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str
     """
     unknown = sorted(set(overrides) - set(_OVERRIDES))
     if unknown:
-        raise TypeError(f"load_pretrain_model got unknown options {unknown}; known: {', '.join(_OVERRIDES)}")
+        raise InvalidInputTypeError(f"load_pretrain_model got unknown options {unknown}; known: {', '.join(_OVERRIDES)}")
     if source is not None and init_encoder is not None:
-        raise ValueError("pass either source= (encoder + decoders from one file) or init_encoder= (encoder only, "
+        raise InvalidInputError("pass either source= (encoder + decoders from one file) or init_encoder= (encoder only, "
                          "fresh decoders), not both")
     ckpt: Optional[Checkpoint] = None
     info: Dict[str, Any] = {"source": None}
@@ -116,7 +116,7 @@ def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str
         else:
             enc_src = parse_source(init_encoder)
             if not isinstance(enc_src, (FileSource, FolderSource)):
-                raise ValueError(f"init_encoder= takes a local checkpoint file or folder, got {enc_src}; for the "
+                raise InvalidInputError(f"init_encoder= takes a local checkpoint file or folder, got {enc_src}; for the "
                                  "published weights use load_pretrain_model('vit-b16') (encoder + decoders)")
             enc_ckpt = read_checkpoint(enc_src.path)
             where, sd = str(enc_ckpt.path), enc_ckpt.state_dict

@@ -13,6 +13,8 @@ from typing import Optional, Sequence, Tuple, Union
 import numpy as np
 import torch
 
+from ..errors import InvalidInputError
+
 __all__ = ["num_kept", "random_masking", "mask_noise", "patchify", "unpatchify", "pixel_target", "masked_mse"]
 
 #: Added to the per-patch variance before the square root of ``norm_pix_loss`` (MAE's value).
@@ -22,7 +24,7 @@ NORM_PIX_EPS = 1e-6
 def num_kept(num_patches: int, ratio: float) -> int:
     """``int(L * (1 - ratio))``, MAE's rule: 49 of 196 at 0.75, 9 of 196 at 0.95."""
     if not 0.0 < float(ratio) < 1.0:
-        raise ValueError(f"mask ratio must be in (0, 1) so that some patches are removed and the loss is "
+        raise InvalidInputError(f"mask ratio must be in (0, 1) so that some patches are removed and the loss is "
                          f"defined, got {ratio}")
     return int(num_patches * (1 - ratio))
 
@@ -44,10 +46,10 @@ def random_masking(x: torch.Tensor, ratio: float,
         ids_keep (N, keep))``; ``ids_restore`` undoes the shuffle (MAE's decoder uses it).
     """
     if x.ndim != 3:
-        raise ValueError(f"random_masking expects tokens of shape (N, L, D), got {tuple(x.shape)}")
+        raise InvalidInputError(f"random_masking expects tokens of shape (N, L, D), got {tuple(x.shape)}")
     n, length, d = x.shape
     if tuple(noise.shape) != (n, length):
-        raise ValueError(f"noise must have shape (N, L) = {(n, length)} (one value per patch), "
+        raise InvalidInputError(f"noise must have shape (N, L) = {(n, length)} (one value per patch), "
                          f"got {tuple(noise.shape)}")
     keep = num_kept(length, ratio)
     noise = noise.to(x.device)
@@ -68,10 +70,10 @@ def patchify(imgs: torch.Tensor, p: int = 16) -> torch.Tensor:
     generalised to non-square grids; patch ``i*w + j`` is grid row ``i``, column ``j``.
     """
     if imgs.ndim != 4:
-        raise ValueError(f"patchify expects images (N, C, H, W), got {tuple(imgs.shape)}")
+        raise InvalidInputError(f"patchify expects images (N, C, H, W), got {tuple(imgs.shape)}")
     n, c, hh, ww = imgs.shape
     if hh % p or ww % p:
-        raise ValueError(f"image size {hh}x{ww} is not a multiple of the patch size {p}")
+        raise InvalidInputError(f"image size {hh}x{ww} is not a multiple of the patch size {p}")
     h, w = hh // p, ww // p
     x = imgs.reshape(n, c, h, p, w, p)
     x = torch.einsum("nchpwq->nhwpqc", x)
@@ -81,7 +83,7 @@ def patchify(imgs: torch.Tensor, p: int = 16) -> torch.Tensor:
 def unpatchify(x: torch.Tensor, p: int, h: int, w: int) -> torch.Tensor:
     """Inverse of :func:`patchify`: ``(N, h*w, p*p*C) -> (N, C, h*p, w*p)`` for an ``h x w`` grid."""
     if x.ndim != 3 or x.shape[1] != h * w or x.shape[2] % (p * p):
-        raise ValueError(f"unpatchify expects (N, {h}*{w}, p*p*C) with p={p}, got {tuple(x.shape)}")
+        raise InvalidInputError(f"unpatchify expects (N, {h}*{w}, p*p*C) with p={p}, got {tuple(x.shape)}")
     n, c = x.shape[0], x.shape[2] // (p * p)
     x = x.reshape(n, h, w, p, p, c)
     x = torch.einsum("nhwpqc->nchpwq", x)
@@ -118,10 +120,10 @@ def masked_mse(pred: torch.Tensor, target_imgs: torch.Tensor, mask: torch.Tensor
     if target is None:
         target = pixel_target(target_imgs, p, norm_pix)
     if pred.shape != target.shape:
-        raise ValueError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ: the images "
+        raise InvalidInputError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ: the images "
                          f"must be the ones the encoder saw, at patch size {p}")
     if mask.shape != pred.shape[:2]:
-        raise ValueError(f"mask must have shape (N, L) = {tuple(pred.shape[:2])}, got {tuple(mask.shape)}")
+        raise InvalidInputError(f"mask must have shape (N, L) = {tuple(pred.shape[:2])}, got {tuple(mask.shape)}")
     per_patch = ((pred.float() - target) ** 2).mean(dim=-1)
     mask = mask.to(per_patch.dtype)
     # No clamp: a mask without removed patches has no loss (0/0 = NaN) and the model's mask

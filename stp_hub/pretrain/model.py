@@ -34,7 +34,7 @@ from torch.utils.checkpoint import checkpoint
 from .._lazy import lazy_attributes
 from ..checkpoints import check_pos_embed
 from ..encoder import STPEncoder
-from ..errors import CheckpointError
+from ..errors import CheckpointError, InvalidInputError, InvalidInputTypeError
 from ..layout import (
     Shape,
     describe_problems,
@@ -105,17 +105,17 @@ class STPPretrainModel(nn.Module):
                  temporal_decoder: str = "self-cross") -> None:
         super().__init__()
         if not isinstance(arch, ArchConfig) or not isinstance(decoder, DecoderConfig):
-            raise TypeError("arch must be an ArchConfig and decoder a DecoderConfig "
+            raise InvalidInputTypeError("arch must be an ArchConfig and decoder a DecoderConfig "
                             f"(got {type(arch).__name__}, {type(decoder).__name__})")
         if temporal_decoder not in TEMPORAL_DECODERS:
-            raise ValueError(f"temporal_decoder must be one of {TEMPORAL_DECODERS}, got {temporal_decoder!r}")
+            raise InvalidInputError(f"temporal_decoder must be one of {TEMPORAL_DECODERS}, got {temporal_decoder!r}")
         for _name, r in (("mask_ratio_current", mask_ratio_current), ("mask_ratio_future", mask_ratio_future)):
             num_kept(1, r)  # validates 0 < r < 1 with a clear message
         weights = tuple(float(w) for w in loss_weights)
         if len(weights) != 2:
-            raise ValueError(f"loss_weights must be (w_current, w_future), got {loss_weights!r}")
+            raise InvalidInputError(f"loss_weights must be (w_current, w_future), got {loss_weights!r}")
         if decoder.embed_dim % 4 or decoder.embed_dim % decoder.num_heads:
-            raise ValueError(f"decoder embed_dim {decoder.embed_dim} must be divisible by 4 (sin-cos table) and "
+            raise InvalidInputError(f"decoder embed_dim {decoder.embed_dim} must be divisible by 4 (sin-cos table) and "
                              f"by num_heads {decoder.num_heads}")
         self.arch, self.decoder_config = arch, decoder
         self.mask_ratio_current, self.mask_ratio_future = float(mask_ratio_current), float(mask_ratio_future)
@@ -293,7 +293,7 @@ class STPPretrainModel(nn.Module):
             return (current,)
         future = self.encoder.check_input(future)
         if current.shape != future.shape:
-            raise ValueError(f"current {tuple(current.shape)} and future {tuple(future.shape)} frames must have "
+            raise InvalidInputError(f"current {tuple(current.shape)} and future {tuple(future.shape)} frames must have "
                              "the same shape: both come from one clip and share one crop")
         return current, future
 

@@ -14,6 +14,7 @@ from typing import Any, Dict, Iterable, List, Sequence, Tuple
 import torch
 from torch import nn
 
+from ..errors import InvalidInputError
 from ..optim import param_groups as _param_groups
 
 __all__ = ["absolute_lr", "cosine_lr", "param_groups", "build_optimizer", "set_lr", "PAPER_BETAS",
@@ -31,7 +32,7 @@ def absolute_lr(blr: float, effective_batch: int) -> float:
     4096 with blr 1.5e-4 gives 2.4e-3.
     """
     if effective_batch < 1:
-        raise ValueError(f"effective batch must be >= 1, got {effective_batch}")
+        raise InvalidInputError(f"effective batch must be >= 1, got {effective_batch}")
     return float(blr) * int(effective_batch) / 256.0
 
 
@@ -43,9 +44,9 @@ def cosine_lr(it: float, total: float, warmup: float, lr: float, min_lr: float =
     exactly MAE's ``adjust_learning_rate``. Past ``total`` it stays at ``min_lr``.
     """
     if total <= 0:
-        raise ValueError(f"the schedule needs a positive length, got total={total}")
+        raise InvalidInputError(f"the schedule needs a positive length, got total={total}")
     if warmup < 0 or warmup > total:
-        raise ValueError(f"warmup ({warmup}) must be in [0, total={total}]")
+        raise InvalidInputError(f"warmup ({warmup}) must be in [0, total={total}]")
     if it < warmup:
         return lr * it / warmup
     if total == warmup or it >= total:
@@ -73,7 +74,7 @@ def build_optimizer(model: nn.Module, lr: float, weight_decay: float = PAPER_WEI
     b1, b2 = (float(b) for b in betas)
     groups = param_groups(model, weight_decay)
     if not groups:
-        raise ValueError("the model has no trainable parameters (is the encoder frozen?)")
+        raise InvalidInputError("the model has no trainable parameters (is the encoder frozen?)")
     try:
         # The fused kernel (CPU and CUDA): same update, one pass over memory. On CPU it is ~4x
         # faster than the foreach path for ViT-B's 146 M parameters, which matters at small batches.

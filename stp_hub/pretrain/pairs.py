@@ -20,7 +20,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from ..errors import STPHubError
+from ..errors import InvalidInputError, STPHubError
 from ..registry import IMAGENET_MEAN, IMAGENET_STD
 from .augment import PairedTransform
 from .sampling import DEFAULT_SAMPLING, FrameSampling, check_clip_lengths
@@ -45,7 +45,7 @@ def _seed_words(*values: int) -> List[int]:
     for v in values:
         v = int(v)
         if v < 0:
-            raise ValueError(f"seeds, epochs and indices must be >= 0, got {v}.")
+            raise InvalidInputError(f"seeds, epochs and indices must be >= 0, got {v}.")
         words.append(v)
     return words
 
@@ -74,7 +74,7 @@ class PairDataset(Dataset):
                  seed: int = 0, max_retries: int = 10,
                  mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> None:
         if max_retries < 0:
-            raise ValueError(f"max_retries must be >= 0, got {max_retries}.")
+            raise InvalidInputError(f"max_retries must be >= 0, got {max_retries}.")
         self.sampling = (sampling or DEFAULT_SAMPLING).with_interval(interval)
         self.transform = PairedTransform(size, augment, scale, ratio, hflip_p, mean, std)
         self.seed = _seed_words(seed)[0]

@@ -14,6 +14,8 @@ from typing import Iterable, Optional, Tuple, Union
 import numpy as np
 import torch
 
+from ..errors import InvalidInputError
+
 __all__ = ["FrameSampling", "sample_pair", "check_clip_lengths", "DEFAULT_SAMPLING"]
 
 # The datasets' historical logger name: users' logging configuration keeps applying.
@@ -57,20 +59,20 @@ class FrameSampling:
 
     def __post_init__(self) -> None:
         if int(self.interval) != self.interval or self.interval < 1:
-            raise ValueError(f"interval must be a positive integer, got {self.interval!r}.")
+            raise InvalidInputError(f"interval must be a positive integer, got {self.interval!r}.")
         if self.start_margin < 0 or self.end_margin < 0 or self.slack < 0:
-            raise ValueError(
+            raise InvalidInputError(
                 "start_margin, end_margin and slack must be >= 0, got "
                 f"{self.start_margin}, {self.end_margin}, {self.slack}."
             )
         if self.long_clip_min < self.start_margin + self.end_margin:
-            raise ValueError(
+            raise InvalidInputError(
                 f"long_clip_min ({self.long_clip_min}) must be >= start_margin + end_margin "
                 f"({self.start_margin} + {self.end_margin}); otherwise a clip just above the "
                 "threshold has no valid start frame."
             )
         if not 0.0 < self.alpha <= 0.5:
-            raise ValueError(f"alpha must be in (0, 0.5], got {self.alpha}.")
+            raise InvalidInputError(f"alpha must be in (0, 0.5], got {self.alpha}.")
 
     @classmethod
     def fixed(cls, interval: int) -> "FrameSampling":
@@ -95,7 +97,7 @@ class FrameSampling:
         """Draw ``(start, future)`` for a clip of ``length`` frames (see the class doc)."""
         L = int(length)
         if L < 2:
-            raise ValueError(
+            raise InvalidInputError(
                 f"a clip of {L} frame(s) cannot give a (current, future) pair; it needs at "
                 "least 2 frames. Drop such clips from the dataset."
             )
@@ -113,7 +115,7 @@ class FrameSampling:
 def _randint(rng: RNG, low: int, high: int) -> int:
     """One integer uniform in ``[low, high)`` from a numpy or torch generator."""
     if high <= low:
-        raise ValueError(f"empty range [{low}, {high})")
+        raise InvalidInputError(f"empty range [{low}, {high})")
     if rng is None:
         rng = np.random.default_rng()
     if isinstance(rng, torch.Generator):
@@ -149,15 +151,15 @@ def check_clip_lengths(lengths: Iterable[int], sampling: Optional[FrameSampling]
     rules = sampling or DEFAULT_SAMPLING
     lens = np.asarray([int(x) for x in lengths], dtype=np.int64)
     if lens.size == 0:
-        raise ValueError(f"{where} has no clips.")
+        raise InvalidInputError(f"{where} has no clips.")
     longest = int(lens.max())
     if longest < 2:
-        raise ValueError(
+        raise InvalidInputError(
             f"every clip of {where} has fewer than 2 frames (longest has {longest}); a "
             "(current, future) pair needs at least 2."
         )
     if rules.interval >= longest:
-        raise ValueError(
+        raise InvalidInputError(
             f"the interval {rules.interval} is longer than every clip (longest has {longest} "
             f"frames) in {where}; lower the interval (e.g. interval=4 for robot demos) or "
             "use longer clips."

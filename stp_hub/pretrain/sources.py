@@ -14,6 +14,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
 import numpy as np
 
+from ..errors import InvalidInputError, MissingFileError
 from ..io.episodes import EPISODE_SUFFIXES, EpisodeFrames
 from ..io.images import IMAGE_EXTENSIONS, natural_key, read_image
 from .pairs import PairDataset
@@ -63,9 +64,9 @@ class VideoFolderDataset(PairDataset):
         elif os.path.isdir(self.root):
             self.files = _walk_files(self.root, extensions)
         else:
-            raise FileNotFoundError(f"no such video file or folder: {self.root}")
+            raise MissingFileError(f"no such video file or folder: {self.root}")
         if not self.files:
-            raise FileNotFoundError(
+            raise MissingFileError(
                 f"no video files ({' '.join(extensions)}) under {self.root}; point root at the "
                 "folder that holds them."
             )
@@ -102,7 +103,7 @@ class FrameFolderDataset(PairDataset):
         super().__init__(**kwargs)
         self.root = os.fspath(root)
         if not os.path.isdir(self.root):
-            raise FileNotFoundError(f"no such frame folder: {self.root}")
+            raise MissingFileError(f"no such frame folder: {self.root}")
         self.clips: List[Tuple[str, List[str]]] = []
         for dirpath, dirnames, filenames in os.walk(self.root, followlinks=True):
             dirnames.sort()
@@ -118,12 +119,12 @@ class FrameFolderDataset(PairDataset):
             while parent != top and os.path.dirname(parent) != parent:
                 parent = os.path.dirname(parent)
                 if parent in clip_dirs:
-                    raise ValueError(
+                    raise InvalidInputError(
                         f"{parent} holds frames and also sub-folders of frames; every clip must "
                         "be a leaf folder. Move its frames into a sub-folder of their own."
                     )
         if not self.clips:
-            raise FileNotFoundError(
+            raise MissingFileError(
                 f"no image frames ({' '.join(extensions)}) under {self.root}; expected one "
                 "sub-folder of frames per clip."
             )
@@ -165,11 +166,11 @@ class EgoClipDataset(PairDataset):
         self.manifest = os.fspath(manifest_csv)
         self.root = os.fspath(root) if root is not None else os.path.dirname(os.path.abspath(self.manifest))
         if frame_index_base not in (None, 0, 1):
-            raise ValueError(f"frame_index_base must be None (detect), 0 or 1, got {frame_index_base!r}.")
+            raise InvalidInputError(f"frame_index_base must be None (detect), 0 or 1, got {frame_index_base!r}.")
         self.frame_index_base = frame_index_base
         self.image_ext = image_ext
         if not os.path.isfile(self.manifest):
-            raise FileNotFoundError(f"no such EgoClip manifest: {self.manifest}")
+            raise MissingFileError(f"no such EgoClip manifest: {self.manifest}")
         self.dirs: List[str] = []
         self.texts: List[str] = []
         lengths: List[int] = []
@@ -178,7 +179,7 @@ class EgoClipDataset(PairDataset):
             header = [h.strip() for h in (reader.fieldnames or [])]
             missing = [c for c in self.REQUIRED_COLUMNS if c not in header]
             if missing:
-                raise ValueError(
+                raise InvalidInputError(
                     f"{self.manifest} lacks the column(s) {', '.join(missing)}; an EgoClip "
                     f"manifest needs {', '.join(self.REQUIRED_COLUMNS)} (found: {', '.join(header) or 'none'})."
                 )
@@ -187,7 +188,7 @@ class EgoClipDataset(PairDataset):
                 try:
                     length = int(float(row["length"]))
                 except (TypeError, ValueError):
-                    raise ValueError(
+                    raise InvalidInputError(
                         f"{self.manifest}, line {row_no}: length {row['length']!r} is not a "
                         "number of frames."
                     ) from None
@@ -199,7 +200,7 @@ class EgoClipDataset(PairDataset):
                 self.texts.append(row["clip_text"])
                 lengths.append(length)
         if not self.dirs:
-            raise ValueError(f"{self.manifest} lists no clips.")
+            raise InvalidInputError(f"{self.manifest} lists no clips.")
         self._lengths = np.asarray(lengths, dtype=np.int64)
         self._bases: Dict[int, int] = {}
         if validate:
@@ -265,15 +266,15 @@ class DemoEpisodeDataset(PairDataset):
             elif os.path.isfile(p):
                 self.files = [p]
             else:
-                raise FileNotFoundError(f"no such episode file or folder: {p}")
+                raise MissingFileError(f"no such episode file or folder: {p}")
         else:
             self.files = [os.fspath(x) for x in paths_or_dir]
             self.root = os.path.commonpath(self.files) if self.files else "<empty list>"
             for f in self.files:
                 if not _has_ext(f, EPISODE_EXTENSIONS):
-                    raise ValueError(f"{f}: episodes must be .npy or .npz files.")
+                    raise InvalidInputError(f"{f}: episodes must be .npy or .npz files.")
         if not self.files:
-            raise FileNotFoundError(f"no .npy or .npz episodes under {self.root}.")
+            raise MissingFileError(f"no .npy or .npz episodes under {self.root}.")
         self._episodes = [EpisodeFrames(f, key) for f in self.files]
         if validate:
             self.validate()

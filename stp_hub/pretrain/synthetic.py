@@ -19,6 +19,8 @@ from typing import Any, Dict, List, Optional, Tuple, Union, cast
 
 import numpy as np
 
+from ..errors import InvalidInputError, UsageError
+
 __all__ = ["make_moving_shapes_episode", "make_moving_shapes_video", "shape_tracks"]
 
 _BACKGROUND = np.array([12, 12, 20], dtype=np.uint8)
@@ -47,11 +49,11 @@ def shape_tracks(T: int, H: int, W: int, seed: int = 0,
     ground-truth motion.
     """
     if T < 1 or H < 8 or W < 8:
-        raise ValueError(f"need T >= 1 and H, W >= 8 pixels, got T={T}, H={H}, W={W}.")
+        raise InvalidInputError(f"need T >= 1 and H, W >= 8 pixels, got T={T}, H={H}, W={W}.")
     rng = np.random.default_rng(seed)
     k = int(rng.integers(1, 4)) if n_shapes is None else int(n_shapes)
     if not 1 <= k <= len(_PALETTE):
-        raise ValueError(f"n_shapes must be in [1, {len(_PALETTE)}], got {n_shapes}.")
+        raise InvalidInputError(f"n_shapes must be in [1, {len(_PALETTE)}], got {n_shapes}.")
     colors = rng.permutation(len(_PALETTE))[:k]
     t = np.arange(T, dtype=np.float64)
     tracks = []
@@ -112,7 +114,7 @@ def _pick_codec(codec: Optional[str]) -> str:
             return name
         except Exception:
             continue
-    raise RuntimeError(
+    raise UsageError(
         f"none of the video encoders {candidates} is available in this PyAV build; "
         "install a PyAV wheel (which bundles FFmpeg with libx264) or pass codec=."
     )
@@ -134,7 +136,7 @@ def make_moving_shapes_video(path: Union[str, "os.PathLike[str]"], n_frames: int
 
     H, W = int(size[0]), int(size[1])
     if H % 2 or W % 2:
-        raise ValueError(f"size must be even for yuv420p video, got (H, W) = ({H}, {W}).")
+        raise InvalidInputError(f"size must be even for yuv420p video, got (H, W) = ({H}, {W}).")
     frames = make_moving_shapes_episode(n_frames, H, W, seed, n_shapes)
     name = _pick_codec(codec)
     path = os.fspath(path)

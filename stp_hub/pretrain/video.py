@@ -25,7 +25,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from ..errors import STPHubError
+from ..errors import InvalidInputError, STPHubError
 
 __all__ = [
     "VIDEO_EXTENSIONS",
@@ -233,7 +233,7 @@ class VideoReaderPool:
 
     def __init__(self, max_open: int = 4, decode_threads: int = 1) -> None:
         if max_open < 1:
-            raise ValueError(f"max_open must be at least 1, got {max_open}.")
+            raise InvalidInputError(f"max_open must be at least 1, got {max_open}.")
         self.max_open = int(max_open)
         self.decode_threads = int(decode_threads)
         self._indices: Dict[str, VideoIndex] = {}

@@ -15,6 +15,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple, cast
 import numpy as np
 import torch
 
+from ..errors import InvalidInputError
 from ..registry import IMAGENET_MEAN, IMAGENET_STD
 from .masking import NORM_PIX_EPS, patchify, unpatchify
 
@@ -49,7 +50,7 @@ def _as_batch(x: Any, size: Optional[int], mean: Sequence[float], std: Sequence[
     from ..transforms import Preprocessor
 
     if size is None:
-        raise ValueError("raw images need a size to be resized to (size=...)")
+        raise InvalidInputError("raw images need a size to be resized to (size=...)")
     rgb = Tuple[float, float, float]  # per-channel values, as the caller gave them
     pre = Preprocessor(DataConfig(input_size=(size, size), mean=cast(rgb, tuple(mean)), std=cast(rgb, tuple(std))))
     return pre(x)
@@ -69,7 +70,7 @@ def prediction_panels(model: Any, current: Any, future: Any, *, noise_current: O
     cur = _as_batch(current, size or model.arch.img_size, mean, std)
     fut = _as_batch(future, size or model.arch.img_size, mean, std)
     if cur.shape[0] != 1 or fut.shape != cur.shape:
-        raise ValueError(f"expected one frame pair of equal shape, got {tuple(cur.shape)} and {tuple(fut.shape)}")
+        raise InvalidInputError(f"expected one frame pair of equal shape, got {tuple(cur.shape)} and {tuple(fut.shape)}")
     p = model.patch_size
     gh, gw = cur.shape[-2] // p, cur.shape[-1] // p
     g = torch.Generator().manual_seed(int(seed))
