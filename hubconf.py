@@ -26,9 +26,11 @@ def _load(variant: str, pretrained: bool, checkpoint, kwargs):
     enc = load_stp(parse_source(checkpoint), **kwargs)
     expected = get_variant(variant).arch
     if enc.arch != expected:
-        raise ValueError(f"the checkpoint {checkpoint} holds a ViT with embed_dim={enc.arch.embed_dim}, "
-                         f"depth={enc.arch.depth}, not {variant} (embed_dim={expected.embed_dim}, "
-                         f"depth={expected.depth}); use the matching entry point or 'stp_encoder'")
+        raise ValueError(
+            f"the checkpoint {checkpoint} holds a ViT with embed_dim={enc.arch.embed_dim}, "
+            f"depth={enc.arch.depth}, not {variant} (embed_dim={expected.embed_dim}, "
+            f"depth={expected.depth}); use the matching entry point or 'stp_encoder'"
+        )
     return enc
 
 

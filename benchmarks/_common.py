@@ -38,6 +38,7 @@ def informational(value: float) -> Dict[str, Any]:
 
 def goals_line(goals: Dict[str, Dict[str, Any]]) -> str:
     """``Goals: name MET (value vs goal); ...``; informational entries carry no verdict."""
+
     def one(name: str, g: Dict[str, Any]) -> str:
         if g["met"] is None:
             return f"{name} ({g['value']:.3g}, informational)"

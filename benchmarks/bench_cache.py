@@ -34,15 +34,23 @@ from stp_hub.adapters import FeatureCache  # noqa: E402
 
 
 def report(out: Dict[str, Any]) -> str:
-    lines = [f"# bench_cache  {out['date']}  torch {torch.__version__}  threads {out['threads']}  "
-             f"load {out['load_start']} -> {out['load_end']}",
-             f"{out['frames']} frames 224x224 uint8 in {out['episodes']} episodes, batch {out['batch']}, "
-             f"{out['dtype']}, {out['repeats']} alternating repeats (medians)", "",
-             "| path | frames/s | runs |", "|---|---|---|"]
+    lines = [
+        f"# bench_cache  {out['date']}  torch {torch.__version__}  threads {out['threads']}  "
+        f"load {out['load_start']} -> {out['load_end']}",
+        f"{out['frames']} frames 224x224 uint8 in {out['episodes']} episodes, batch {out['batch']}, "
+        f"{out['dtype']}, {out['repeats']} alternating repeats (medians)",
+        "",
+        "| path | frames/s | runs |",
+        "|---|---|---|",
+    ]
     for k in ("extract", "cache_build"):
         lines.append(f"| {k} | {out[k]['fps']:.2f} | {', '.join(f'{v:.2f}' for v in out[k]['runs'])} |")
-    lines += ["", f"build / extract = {out['ratio']:.3f} (median of per-pair ratios {out['ratio_paired']:.3f})",
-              "", goals_line(out["goals"])]
+    lines += [
+        "",
+        f"build / extract = {out['ratio']:.3f} (median of per-pair ratios {out['ratio_paired']:.3f})",
+        "",
+        goals_line(out["goals"]),
+    ]
     return "\n".join(lines)
 
 
@@ -59,9 +67,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     enc = load_stp("vit-b16", pretrained=False, dtype=args.dtype)
     rng = np.random.default_rng(0)
     frames = rng.integers(0, 256, (args.frames, 224, 224, 3), dtype=np.uint8)
-    out: Dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "threads": torch.get_num_threads(),
-                           "load_start": load_average(), "frames": args.frames, "episodes": args.episodes,
-                           "batch": args.batch, "dtype": args.dtype, "repeats": args.repeats}
+    out: Dict[str, Any] = {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "threads": torch.get_num_threads(),
+        "load_start": load_average(),
+        "frames": args.frames,
+        "episodes": args.episodes,
+        "batch": args.batch,
+        "dtype": args.dtype,
+        "repeats": args.repeats,
+    }
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         paths = []

@@ -31,18 +31,27 @@ TASK = "button-press-topdown-v3"
 
 
 def report(out: Dict[str, Any]) -> str:
-    lines = [f"# bench_eval  {out['date']}  torch {out['torch']}  threads {out['threads']}  "
-             f"load {out['load_start']} -> {out['load_end']}",
-             f"{TASK}, top_cap2 {out['size']}x{out['size']}, {'fast render' if out['fast_render'] else 'shadows on'}, "
-             f"{out['model']} {out['dtype']}, {out['steps']} vector steps per run", "",
-             "| envs | env-steps/s | physics ms | render ms | encoder ms | policy ms | per env-step ms |",
-             "|---|---|---|---|---|---|---|"]
+    lines = [
+        f"# bench_eval  {out['date']}  torch {out['torch']}  threads {out['threads']}  "
+        f"load {out['load_start']} -> {out['load_end']}",
+        f"{TASK}, top_cap2 {out['size']}x{out['size']}, {'fast render' if out['fast_render'] else 'shadows on'}, "
+        f"{out['model']} {out['dtype']}, {out['steps']} vector steps per run",
+        "",
+        "| envs | env-steps/s | physics ms | render ms | encoder ms | policy ms | per env-step ms |",
+        "|---|---|---|---|---|---|---|",
+    ]
     for r in out["runs"]:
         per = {k: 1000 * r[k] / r["env_steps"] for k in ("physics", "render", "encoder", "policy")}
-        lines.append(f"| {r['envs']} | {r['steps_per_s']:.2f} | {per['physics']:.1f} | {per['render']:.1f} | "
-                     f"{per['encoder']:.1f} | {per['policy']:.2f} | {1000 / r['steps_per_s']:.1f} |")
-    lines += ["", "ms columns: seconds spent per env-step (an 8-env step is 8 env-steps).", "",
-              goals_line(out["goals"])]
+        lines.append(
+            f"| {r['envs']} | {r['steps_per_s']:.2f} | {per['physics']:.1f} | {per['render']:.1f} | "
+            f"{per['encoder']:.1f} | {per['policy']:.2f} | {1000 / r['steps_per_s']:.1f} |"
+        )
+    lines += [
+        "",
+        "ms columns: seconds spent per env-step (an 8-env step is 8 env-steps).",
+        "",
+        goals_line(out["goals"]),
+    ]
     return "\n".join(lines)
 
 
@@ -73,9 +82,17 @@ def one_run(n: int, args: argparse.Namespace, enc: Any) -> Dict[str, Any]:
     physics = sum(e.timings["physics"] for e in subs)
     render = sum(e.timings["render"] for e in subs)
     env_steps = n * args.steps
-    return {"envs": n, "wall_s": wall, "env_steps": env_steps, "steps_per_s": env_steps / wall,
-            "physics": physics, "render": render, "policy": r.timings["policy"],
-            "encoder": max(0.0, r.timings["env"] - physics - render), "success": float(np.mean(r.success))}
+    return {
+        "envs": n,
+        "wall_s": wall,
+        "env_steps": env_steps,
+        "steps_per_s": env_steps / wall,
+        "physics": physics,
+        "render": render,
+        "policy": r.timings["policy"],
+        "encoder": max(0.0, r.timings["env"] - physics - render),
+        "success": float(np.mean(r.success)),
+    }
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -99,10 +116,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     pretrained = not (args.model in ("vit-b16", "vit-l16") and not Path(args.model).exists())
     enc = stp_hub.load_stp(args.model, pretrained=pretrained, dtype=args.dtype, device=args.device)
-    out: Dict[str, Any] = {"date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-                           "torch": torch.__version__, "threads": torch.get_num_threads(), "load_start": load_average(),
-                           "size": args.size, "fast_render": args.fast_render, "model": args.model,
-                           "dtype": args.dtype, "steps": args.steps, "device": str(args.device or "cpu")}
+    out: Dict[str, Any] = {
+        "date": datetime.datetime.now(datetime.timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
+        "torch": torch.__version__,
+        "threads": torch.get_num_threads(),
+        "load_start": load_average(),
+        "size": args.size,
+        "fast_render": args.fast_render,
+        "model": args.model,
+        "dtype": args.dtype,
+        "steps": args.steps,
+        "device": str(args.device or "cpu"),
+    }
     out["runs"] = [one_run(n, args, enc) for n in args.envs]
     out["load_end"] = load_average()
     by = {r["envs"]: r["steps_per_s"] for r in out["runs"]}

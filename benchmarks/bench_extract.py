@@ -40,15 +40,25 @@ from _common import at_least, at_most, finish, goals_line, load_average  # noqa:
 from stp_hub import load_stp  # noqa: E402
 from stp_hub.transforms import Preprocessor  # noqa: E402
 
-GOALS = {"fp32_b32_roofline": 0.85, "bf16_b32_roofline": 0.60, "b1_vs_b32_per_image": 1.5,
-         "preprocess_share": 0.05}
+GOALS = {"fp32_b32_roofline": 0.85, "bf16_b32_roofline": 0.60, "b1_vs_b32_per_image": 1.5, "preprocess_share": 0.05}
 
 
 # ---------------------------------------------------------------------------- machine
 def cpu_flags() -> List[str]:
     """The performance-relevant flags of /proc/cpuinfo (empty where there is none)."""
-    wanted = ("avx2", "fma", "avx512f", "avx512bw", "avx512_bf16", "avx512_fp16", "avx512_vnni",
-              "amx_bf16", "amx_int8", "amx_tile", "amx_fp16")
+    wanted = (
+        "avx2",
+        "fma",
+        "avx512f",
+        "avx512bw",
+        "avx512_bf16",
+        "avx512_fp16",
+        "avx512_vnni",
+        "amx_bf16",
+        "amx_int8",
+        "amx_tile",
+        "amx_fp16",
+    )
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():
             if line.startswith("flags"):
@@ -71,10 +81,17 @@ def cpu_model() -> str:
 
 def machine_info(device: torch.device) -> Dict[str, Any]:
     info = {
-        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "python": platform.python_version(),
-        "torch": torch.__version__, "cpu": cpu_model(), "cpu_flags": cpu_flags(), "cpus": os.cpu_count(),
-        "threads": torch.get_num_threads(), "interop_threads": torch.get_num_interop_threads(),
-        "mkldnn": torch.backends.mkldnn.is_available(), "device": str(device), "load_average_start": load_average(),
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "cpu": cpu_model(),
+        "cpu_flags": cpu_flags(),
+        "cpus": os.cpu_count(),
+        "threads": torch.get_num_threads(),
+        "interop_threads": torch.get_num_interop_threads(),
+        "mkldnn": torch.backends.mkldnn.is_available(),
+        "device": str(device),
+        "load_average_start": load_average(),
     }
     try:
         import timm
@@ -108,7 +125,7 @@ class Roofline:
         g = torch.Generator(device="cpu").manual_seed(0)
         self.a = torch.randn(n, n, generator=g).to(device, dtype)
         self.b = torch.randn(n, n, generator=g).to(device, dtype)
-        self.flop = 2.0 * n ** 3
+        self.flop = 2.0 * n**3
         self.device = device
         for _ in range(3):
             torch.mm(self.a, self.b)
@@ -147,8 +164,9 @@ def uint8_images(n: int, h: int, w: int, seed: int = 0) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------- measurements
-def bench_extract(enc: Any, images: torch.Tensor, batch: int, roof: Roofline, flop_img: float,
-                  repeats: int, device: torch.device) -> Dict[str, Any]:
+def bench_extract(
+    enc: Any, images: torch.Tensor, batch: int, roof: Roofline, flop_img: float, repeats: int, device: torch.device
+) -> Dict[str, Any]:
     """Paired runs: (roofline now, extract now) x repeats; medians of img/s and of the fraction."""
     t0 = time.perf_counter()
     enc.extract(images, batch_size=batch)  # warm-up (and compilation with --compile)
@@ -162,14 +180,21 @@ def bench_extract(enc: Any, images: torch.Tensor, batch: int, roof: Roofline, fl
         img_s.append(ips)
         roofs.append(r)
         fracs.append(ips * flop_img / 1e9 / r)
-    return {"batch": batch, "img_s": statistics.median(img_s), "ms_per_image": 1e3 / statistics.median(img_s),
-            "frac_paired": statistics.median(fracs), "roofline_gflops": statistics.median(roofs),
-            "runs_roofline_gflops": [round(v) for v in roofs],
-            "runs_img_s": [round(v, 3) for v in img_s], "warmup_s": round(warmup_s, 3)}
+    return {
+        "batch": batch,
+        "img_s": statistics.median(img_s),
+        "ms_per_image": 1e3 / statistics.median(img_s),
+        "frac_paired": statistics.median(fracs),
+        "roofline_gflops": statistics.median(roofs),
+        "runs_roofline_gflops": [round(v) for v in roofs],
+        "runs_img_s": [round(v, 3) for v in img_s],
+        "warmup_s": round(warmup_s, 3),
+    }
 
 
-def bench_reference(sd: Dict[str, torch.Tensor], x: torch.Tensor, roof: Roofline, flop_img: float,
-                    repeats: int, device: torch.device) -> Dict[str, Any]:
+def bench_reference(
+    sd: Dict[str, torch.Tensor], x: torch.Tensor, roof: Roofline, flop_img: float, repeats: int, device: torch.device
+) -> Dict[str, Any]:
     from tests.kit.reference import reference_cls
 
     with torch.inference_mode():
@@ -181,8 +206,12 @@ def bench_reference(sd: Dict[str, torch.Tensor], x: torch.Tensor, roof: Roofline
             r = (before + roof.gflops()) / 2
             img_s.append(x.shape[0] / t)
             fracs.append(img_s[-1] * flop_img / 1e9 / r)
-    return {"batch": x.shape[0], "img_s": statistics.median(img_s), "frac_roofline": statistics.median(fracs),
-            "runs_img_s": [round(v, 3) for v in img_s]}
+    return {
+        "batch": x.shape[0],
+        "img_s": statistics.median(img_s),
+        "frac_roofline": statistics.median(fracs),
+        "runs_img_s": [round(v, 3) for v in img_s],
+    }
 
 
 def preprocess_seconds(enc: Any, images: torch.Tensor, batch: int) -> float:
@@ -196,8 +225,7 @@ def preprocess_seconds(enc: Any, images: torch.Tensor, batch: int) -> float:
     return timed(run, enc.device)
 
 
-def bench_preprocess(enc: Any, images: torch.Tensor, batch: int, repeats: int,
-                     device: torch.device) -> Dict[str, Any]:
+def bench_preprocess(enc: Any, images: torch.Tensor, batch: int, repeats: int, device: torch.device) -> Dict[str, Any]:
     enc.extract(images, batch_size=batch)
     preprocess_seconds(enc, images, batch)
     pre_t, ext_t, plain_t = [], [], []
@@ -207,13 +235,17 @@ def bench_preprocess(enc: Any, images: torch.Tensor, batch: int, repeats: int,
         plain_t.append(timed(lambda: list(plain.batches(images, batch, enc.device, enc.dtype)), device))
         ext_t.append(timed(lambda: enc.extract(images, batch_size=batch), device))
     p, e = statistics.median(pre_t), statistics.median(ext_t)
-    return {"input": "x".join(map(str, images.shape[1:3])), "batch": batch, "preprocess_ms": 1e3 * p,
-            "extract_ms": 1e3 * e, "share": p / e,
-            "unfolded_normalise_share": statistics.median(plain_t) / e}
+    return {
+        "input": "x".join(map(str, images.shape[1:3])),
+        "batch": batch,
+        "preprocess_ms": 1e3 * p,
+        "extract_ms": 1e3 * e,
+        "share": p / e,
+        "unfolded_normalise_share": statistics.median(plain_t) / e,
+    }
 
 
-def profile_top_ops(enc: Any, images: torch.Tensor, batch: int, device: torch.device,
-                    rows: int = 10) -> Dict[str, Any]:
+def profile_top_ops(enc: Any, images: torch.Tensor, batch: int, device: torch.device, rows: int = 10) -> Dict[str, Any]:
     """One profiled extract: the top ops by self time and which attention kernel ran."""
     from torch.profiler import ProfilerActivity, profile
 
@@ -226,52 +258,107 @@ def profile_top_ops(enc: Any, images: torch.Tensor, batch: int, device: torch.de
     total = sum(getattr(e, key) for e in events) or 1.0
     top = sorted(events, key=lambda e: getattr(e, key), reverse=True)[:rows]
     attn = sorted({e.key for e in events if "attention" in e.key.lower() and e.key.startswith("aten::_")})
-    return {"batch": batch, "attention_kernels": attn,
-            "top_ops": [{"op": e.key, "self_ms": getattr(e, key) / 1e3, "share": getattr(e, key) / total,
-                         "calls": e.count} for e in top]}
+    return {
+        "batch": batch,
+        "attention_kernels": attn,
+        "top_ops": [
+            {"op": e.key, "self_ms": getattr(e, key) / 1e3, "share": getattr(e, key) / total, "calls": e.count}
+            for e in top
+        ],
+    }
 
 
 # ---------------------------------------------------------------------------- report
 def table(rows: Sequence[Sequence[Any]], header: Sequence[str]) -> str:
-    cells = [[str(h) for h in header]] + [[c if isinstance(c, str) else f"{c:.3g}" if isinstance(c, float)
-                                           else str(c) for c in r] for r in rows]
+    cells = [[str(h) for h in header]] + [
+        [c if isinstance(c, str) else f"{c:.3g}" if isinstance(c, float) else str(c) for c in r] for r in rows
+    ]
     widths = [max(len(r[i]) for r in cells) for i in range(len(header))]
     line = lambda r: "| " + " | ".join(c.ljust(w) for c, w in zip(r, widths)) + " |"  # noqa: E731
-    return "\n".join([line(cells[0]), "|" + "|".join("-" * (w + 2) for w in widths) + "|"] + [line(r) for r in cells[1:]])
+    return "\n".join(
+        [line(cells[0]), "|" + "|".join("-" * (w + 2) for w in widths) + "|"] + [line(r) for r in cells[1:]]
+    )
 
 
 def report(out: Dict[str, Any]) -> str:
-    lines = [f"# bench_extract  {out['machine']['date']}  torch {out['machine']['torch']}  "
-             f"device {out['machine']['device']}  threads {out['machine']['threads']}  "
-             f"load {out['machine']['load_average_start']} -> {out['machine'].get('load_average_end')}",
-             f"CPU: {out['machine']['cpu']}  flags: {' '.join(out['machine']['cpu_flags'])}",
-             f"FLOPs per 224x224 image (FlopCounter, 2xMAC): {out['flops_per_image'] / 1e9:.2f} GFLOP", ""]
-    lines.append("Roofline (matmul %d^3, timed around every extract run; median [max] of the run):"
-                 % out["roofline_n"])
+    lines = [
+        f"# bench_extract  {out['machine']['date']}  torch {out['machine']['torch']}  "
+        f"device {out['machine']['device']}  threads {out['machine']['threads']}  "
+        f"load {out['machine']['load_average_start']} -> {out['machine'].get('load_average_end')}",
+        f"CPU: {out['machine']['cpu']}  flags: {' '.join(out['machine']['cpu_flags'])}",
+        f"FLOPs per 224x224 image (FlopCounter, 2xMAC): {out['flops_per_image'] / 1e9:.2f} GFLOP",
+        "",
+    ]
+    lines.append("Roofline (matmul %d^3, timed around every extract run; median [max] of the run):" % out["roofline_n"])
     for dt, r in out["roofline"].items():
-        lines.append(f"  {dt}: {r['gflops']:.0f} [{r['max_gflops']:.0f}] GFLOP/s -> ceiling {r['ceiling_img_s']:.1f} img/s")
+        lines.append(
+            f"  {dt}: {r['gflops']:.0f} [{r['max_gflops']:.0f}] GFLOP/s -> ceiling {r['ceiling_img_s']:.1f} img/s"
+        )
     ref = out.get("reference")
     rows = []
     for r in out["results"]:
-        rows.append([r["dtype"], r["batch"], r["img_s"], r["ms_per_image"], f"{100 * r['frac_roofline']:.1f}%",
-                     f"{100 * r['frac_paired']:.1f}%", r.get("ratio_to_reference", float("nan")),
-                     r.get("b1_vs_b32", "")])
+        rows.append(
+            [
+                r["dtype"],
+                r["batch"],
+                r["img_s"],
+                r["ms_per_image"],
+                f"{100 * r['frac_roofline']:.1f}%",
+                f"{100 * r['frac_paired']:.1f}%",
+                r.get("ratio_to_reference", float("nan")),
+                r.get("b1_vs_b32", ""),
+            ]
+        )
     if ref:
-        rows.append(["fp32 ref (explicit attn)", ref["batch"], ref["img_s"], 1e3 / ref["img_s"],
-                     f"{100 * ref['frac_roofline']:.1f}%", "", 1.0, ""])
-    lines += ["", table(rows, ["dtype", "batch", "img/s", "ms/img", "of roofline", "(paired)", "x reference",
-                               "b1/b32 per img"]), "",
-              "img/s: median of the timed runs; 'of roofline': vs the run's median roofline; '(paired)': median "
-              "of per-run fractions, each against the matmul bursts timed just before and after it.", ""]
-    prow = [[p["dtype"], p["input"], p["batch"], p["preprocess_ms"], p["extract_ms"], f"{100 * p['share']:.2f}%",
-             f"{100 * p['unfolded_normalise_share']:.2f}%"] for p in out["preprocess"]]
-    lines += ["Preprocessing share of extract time (uint8 input):",
-              table(prow, ["dtype", "input HxW", "batch", "preprocess ms", "extract ms", "share",
-                           "unfolded normalise would be"]), ""]
+        rows.append(
+            [
+                "fp32 ref (explicit attn)",
+                ref["batch"],
+                ref["img_s"],
+                1e3 / ref["img_s"],
+                f"{100 * ref['frac_roofline']:.1f}%",
+                "",
+                1.0,
+                "",
+            ]
+        )
+    lines += [
+        "",
+        table(rows, ["dtype", "batch", "img/s", "ms/img", "of roofline", "(paired)", "x reference", "b1/b32 per img"]),
+        "",
+        "img/s: median of the timed runs; 'of roofline': vs the run's median roofline; '(paired)': median "
+        "of per-run fractions, each against the matmul bursts timed just before and after it.",
+        "",
+    ]
+    prow = [
+        [
+            p["dtype"],
+            p["input"],
+            p["batch"],
+            p["preprocess_ms"],
+            p["extract_ms"],
+            f"{100 * p['share']:.2f}%",
+            f"{100 * p['unfolded_normalise_share']:.2f}%",
+        ]
+        for p in out["preprocess"]
+    ]
+    lines += [
+        "Preprocessing share of extract time (uint8 input):",
+        table(
+            prow, ["dtype", "input HxW", "batch", "preprocess ms", "extract ms", "share", "unfolded normalise would be"]
+        ),
+        "",
+    ]
     for dt, p in out.get("profile", {}).items():
-        lines.append(f"Top ops, {dt}, batch {p['batch']} (attention kernel: {', '.join(p['attention_kernels']) or '?'}):")
-        lines.append(table([[o["op"], o["self_ms"], f"{100 * o['share']:.1f}%", o["calls"]] for o in p["top_ops"]],
-                           ["op", "self ms", "share", "calls"]))
+        lines.append(
+            f"Top ops, {dt}, batch {p['batch']} (attention kernel: {', '.join(p['attention_kernels']) or '?'}):"
+        )
+        lines.append(
+            table(
+                [[o["op"], o["self_ms"], f"{100 * o['share']:.1f}%", o["calls"]] for o in p["top_ops"]],
+                ["op", "self ms", "share", "calls"],
+            )
+        )
         lines.append("")
     lines.append(goals_line(out["goals"]))
     return "\n".join(lines)
@@ -323,9 +410,17 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     big = max(sizes)
     n_img = args.images or max(32, big)
 
-    out: Dict[str, Any] = {"machine": machine_info(device), "roofline_n": n, "compile": args.compile,
-                           "repeats": repeats, "images_per_call": n_img, "results": [], "preprocess": [],
-                           "roofline": {}, "profile": {}}
+    out: Dict[str, Any] = {
+        "machine": machine_info(device),
+        "roofline_n": n,
+        "compile": args.compile,
+        "repeats": repeats,
+        "images_per_call": n_img,
+        "results": [],
+        "preprocess": [],
+        "roofline": {},
+        "profile": {},
+    }
     images = uint8_images(n_img, 224, 224)
     camera = uint8_images(big, 480, 640, seed=1)
     roofs: Dict[str, Roofline] = {}
@@ -342,12 +437,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         flop_img = out["flops_per_image"]
         print(f"[{dt}] roofline ~{roof.gflops():.0f} GFLOP/s", file=sys.stderr, flush=True)
         for b in sizes:
-            imgs = images if b > 1 else images[:max(8, min(16, n_img))]
+            imgs = images if b > 1 else images[: max(8, min(16, n_img))]
             r = bench_extract(enc, imgs, b, roof, flop_img, repeats, device)
             r["dtype"] = dt
             out["results"].append(r)
-            print(f"[{dt}] batch {b}: {r['img_s']:.2f} img/s, {100 * r['frac_paired']:.1f}% of roofline (paired)",
-                  file=sys.stderr, flush=True)
+            print(
+                f"[{dt}] batch {b}: {r['img_s']:.2f} img/s, {100 * r['frac_paired']:.1f}% of roofline (paired)",
+                file=sys.stderr,
+                flush=True,
+            )
         if dt == "bf16" and device.type == "cpu" and not args.compile:
             enc.blocks.fuse = False  # the same encoder through timm's unfused blocks, for comparison
             r = bench_extract(enc, images, big, roof, flop_img, max(2, repeats - 2), device)

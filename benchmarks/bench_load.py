@@ -91,11 +91,19 @@ CHILD = textwrap.dedent("""
 """)
 
 
-def run_child(source: str, env: Dict[str, str], *, preimport: bool, kwargs: Optional[Dict[str, Any]] = None,
-              threads: Optional[int] = None, prefix: Sequence[str] = ()) -> Dict[str, Any]:
+def run_child(
+    source: str,
+    env: Dict[str, str],
+    *,
+    preimport: bool,
+    kwargs: Optional[Dict[str, Any]] = None,
+    threads: Optional[int] = None,
+    prefix: Sequence[str] = (),
+) -> Dict[str, Any]:
     payload = json.dumps({"source": source, "preimport": preimport, "kwargs": kwargs or {}, "threads": threads})
-    proc = subprocess.run([sys.executable, *prefix, "-c", CHILD, payload], env=env, capture_output=True,
-                          text=True, timeout=1800)
+    proc = subprocess.run(
+        [sys.executable, *prefix, "-c", CHILD, payload], env=env, capture_output=True, text=True, timeout=1800
+    )
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     if proc.returncode != 0 or not lines:
         raise RuntimeError(f"child failed (rc={proc.returncode}):\n{proc.stdout[-2000:]}\n{proc.stderr[-4000:]}")
@@ -129,12 +137,17 @@ def median_of(runs: List[Dict[str, Any]]) -> Dict[str, Any]:
 
 def import_profile(env: Dict[str, str], top: int = 12) -> List[Dict[str, Any]]:
     """``python -X importtime``: the slowest imports (cumulative) after torch, for ``import stp_hub.loader``."""
-    proc = subprocess.run([sys.executable, "-X", "importtime", "-c", "import torch; import stp_hub.loader"],
-                          env=env, capture_output=True, text=True, timeout=600)
+    proc = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", "import torch; import stp_hub.loader"],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     rows = []
     torch_seen = False
     for line in proc.stderr.splitlines():
-        parts = [p.strip() for p in line[len("import time:"):].split("|")] if line.startswith("import time:") else []
+        parts = [p.strip() for p in line[len("import time:") :].split("|")] if line.startswith("import time:") else []
         if len(parts) != 3:
             continue
         self_us, cum_us, name = parts
@@ -146,15 +159,26 @@ def import_profile(env: Dict[str, str], top: int = 12) -> List[Dict[str, Any]]:
         rows.append({"module": name.strip(), "cumulative_ms": int(cum_us) / 1e3, "self_ms": int(self_us) / 1e3})
     rows.sort(key=lambda r: r["cumulative_ms"], reverse=True)
     # named explicitly: the chain that used to dominate (timm -> torchvision.ops -> torch._dynamo)
-    key = {"torch._dynamo", "torchvision.ops", "torchvision", "timm", "timm.layers", "huggingface_hub",
-           "safetensors", "stp_hub.loader", "stp_hub.encoder", "sympy"}
+    key = {
+        "torch._dynamo",
+        "torchvision.ops",
+        "torchvision",
+        "timm",
+        "timm.layers",
+        "huggingface_hub",
+        "safetensors",
+        "stp_hub.loader",
+        "stp_hub.encoder",
+        "sympy",
+    }
     picked = rows[:top] + [r for r in rows[top:] if r["module"] in key]
     return picked
 
 
 def cprofile_warm(env: Dict[str, str], top: int = 20) -> str:
     """cProfile of the warm path (after ``import torch``), sorted by cumulative time."""
-    code = textwrap.dedent("""
+    code = textwrap.dedent(
+        """
         import cProfile, pstats, io, torch
         pr = cProfile.Profile(); pr.enable()
         import stp_hub
@@ -164,7 +188,9 @@ def cprofile_warm(env: Dict[str, str], top: int = 20) -> str:
         pr.disable()
         s = io.StringIO(); pstats.Stats(pr, stream=s).sort_stats('cumulative').print_stats(%d)
         print(s.getvalue())
-    """ % top)
+    """
+        % top
+    )
     proc = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=600)
     text = proc.stdout
     start = text.find("   ncalls")
@@ -186,8 +212,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
     tmp = Path(args.workdir) if args.workdir else Path(tempfile.mkdtemp(prefix="stp_bench_load_"))
     tmp.mkdir(parents=True, exist_ok=True)
-    out: Dict[str, Any] = {"date": time.strftime("%Y-%m-%d %H:%M:%S %Z"), "load_average_start": load_average(),
-                           "repeats": args.repeats}
+    out: Dict[str, Any] = {
+        "date": time.strftime("%Y-%m-%d %H:%M:%S %Z"),
+        "load_average_start": load_average(),
+        "repeats": args.repeats,
+    }
     try:
         import torch
 
@@ -195,8 +224,9 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         print("writing random ViT-B/16 files in the published layout ...", file=sys.stderr, flush=True)
         sd = random_state_dict("full", seed=0)
         files = {"stp_vitb_encoder.pth": write_encoder_pth(tmp / "stp_vitb_encoder.pth", sd)}
-        enc_bytes = sum(v.numel() * v.element_size() for k, v in sd.items()
-                        if not k.startswith("decoder") and k != "mask_token")
+        enc_bytes = sum(
+            v.numel() * v.element_size() for k, v in sd.items() if not k.startswith("decoder") and k != "mask_token"
+        )
         out["encoder_weights_mb"] = enc_bytes / 1e6
         training = None
         if not args.no_training:
@@ -205,27 +235,38 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         del sd
         hf_home = tmp / "hf_home"
         make_hf_cache(hf_home, files)
-        env = {**os.environ, "HF_HOME": str(hf_home), "HF_HUB_OFFLINE": "1", "STP_HUB_CACHE": str(tmp / "stp_cache"),
-               "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", "")}
+        env = {
+            **os.environ,
+            "HF_HOME": str(hf_home),
+            "HF_HUB_OFFLINE": "1",
+            "STP_HUB_CACHE": str(tmp / "stp_cache"),
+            "PYTHONPATH": str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""),
+        }
         env.pop("STP_HUB_VERIFY", None)
 
         print("cold load (converts to the safetensors cache) ...", file=sys.stderr, flush=True)
         out["cold"] = run_child("vit-b16", env, preimport=False, threads=args.threads)
         runs = {}
-        for label, source, kw, pre in (("warm_hf_cache", "vit-b16", None, False),
-                                       ("warm_hf_cache_bf16", "vit-b16", {"dtype": "bf16"}, False),
-                                       ("warm_local_file", str(files["stp_vitb_encoder.pth"]), None, False),
-                                       ("memory_hf_cache", "vit-b16", None, True),
-                                       ("memory_hf_cache_bf16", "vit-b16", {"dtype": "bf16"}, True)):
+        for label, source, kw, pre in (
+            ("warm_hf_cache", "vit-b16", None, False),
+            ("warm_hf_cache_bf16", "vit-b16", {"dtype": "bf16"}, False),
+            ("warm_local_file", str(files["stp_vitb_encoder.pth"]), None, False),
+            ("memory_hf_cache", "vit-b16", None, True),
+            ("memory_hf_cache_bf16", "vit-b16", {"dtype": "bf16"}, True),
+        ):
             if label == "warm_local_file":  # its own identity (sha256, memoised) -> its own conversion
                 run_child(source, env, preimport=False, threads=args.threads)
             rs = [run_child(source, env, preimport=pre, kwargs=kw, threads=args.threads) for _ in range(args.repeats)]
             runs[label] = rs
             out[label] = median_of(rs)
             out[label]["runs_warm_s"] = [round(r["warm_s"], 3) for r in rs]
-            print(f"{label}: warm {out[label]['warm_s']:.2f}s (load_stp {out[label]['load_stp_s']:.2f}s, "
-                  f"first forward {out[label]['first_forward_s']:.2f}s, imports {out[label]['import_stp_hub_s']:.2f}s)"
-                  f", peak +{out[label]['peak_extra_mb']:.0f} MB", file=sys.stderr, flush=True)
+            print(
+                f"{label}: warm {out[label]['warm_s']:.2f}s (load_stp {out[label]['load_stp_s']:.2f}s, "
+                f"first forward {out[label]['first_forward_s']:.2f}s, imports {out[label]['import_stp_hub_s']:.2f}s)"
+                f", peak +{out[label]['peak_extra_mb']:.0f} MB",
+                file=sys.stderr,
+                flush=True,
+            )
         if training is not None:
             print("training checkpoint (1.75 GB) ...", file=sys.stderr, flush=True)
             out["training_first"] = run_child(str(training), env, preimport=True, threads=args.threads)
@@ -258,26 +299,41 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 
 def report(out: Dict[str, Any]) -> str:
-    lines = [f"# bench_load  {out['date']}  torch {out['torch']}  load {out['load_average_start']} -> "
-             f"{out['load_average_end']}  (median of {out['repeats']} fresh subprocesses)",
-             f"encoder weights: {out['encoder_weights_mb']:.0f} MB (float32)"
-             + (f"; training checkpoint: {out['training_checkpoint_mb']:.0f} MB" if "training_checkpoint_mb" in out else ""),
-             "(MB = 10^6 bytes)", "",
-             "| path | import torch (excl.) | import stp_hub | load_stp | first forward | warm total "
-             "| peak RSS above start: load / + first forward | module weights |",
-             "|---|---|---|---|---|---|---|---|"]
-    for label in ("cold", "warm_hf_cache", "warm_hf_cache_bf16", "warm_local_file", "memory_hf_cache",
-                  "memory_hf_cache_bf16", "training_first", "training_warm"):
+    lines = [
+        f"# bench_load  {out['date']}  torch {out['torch']}  load {out['load_average_start']} -> "
+        f"{out['load_average_end']}  (median of {out['repeats']} fresh subprocesses)",
+        f"encoder weights: {out['encoder_weights_mb']:.0f} MB (float32)"
+        + (f"; training checkpoint: {out['training_checkpoint_mb']:.0f} MB" if "training_checkpoint_mb" in out else ""),
+        "(MB = 10^6 bytes)",
+        "",
+        "| path | import torch (excl.) | import stp_hub | load_stp | first forward | warm total "
+        "| peak RSS above start: load / + first forward | module weights |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for label in (
+        "cold",
+        "warm_hf_cache",
+        "warm_hf_cache_bf16",
+        "warm_local_file",
+        "memory_hf_cache",
+        "memory_hf_cache_bf16",
+        "training_first",
+        "training_warm",
+    ):
         if label not in out:
             continue
         r = out[label]
-        lines.append(f"| {label} | {r['import_torch_s']:.2f} s | {r['import_stp_hub_s']:.2f} s | {r['load_stp_s']:.2f} s | "
-                     f"{r['first_forward_s']:.2f} s | {r['warm_s']:.2f} s | {r['load_peak_extra_mb']:.0f} MB / "
-                     f"{r['peak_extra_mb']:.0f} MB | {r['weights_mb']:.0f} MB |")
+        lines.append(
+            f"| {label} | {r['import_torch_s']:.2f} s | {r['import_stp_hub_s']:.2f} s | {r['load_stp_s']:.2f} s | "
+            f"{r['first_forward_s']:.2f} s | {r['warm_s']:.2f} s | {r['load_peak_extra_mb']:.0f} MB / "
+            f"{r['peak_extra_mb']:.0f} MB | {r['weights_mb']:.0f} MB |"
+        )
     lines.append("")
-    lines.append("(memory_* and training_* import stp_hub before the start mark, so their 'peak RSS above "
-                 "start' is load memory only; the other rows include the imports. 'load' ends when load_stp returns; "
-                 "the first forward adds activations and, in bf16, the linear weights re-laid out once for AMX.)")
+    lines.append(
+        "(memory_* and training_* import stp_hub before the start mark, so their 'peak RSS above "
+        "start' is load memory only; the other rows include the imports. 'load' ends when load_stp returns; "
+        "the first forward adds activations and, in bf16, the linear weights re-laid out once for AMX.)"
+    )
     lines.append(goals_line(out["goals"]))
     if out.get("importtime_top"):
         lines += ["", "Slowest imports after torch (python -X importtime, cumulative):"]

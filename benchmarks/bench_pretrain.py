@@ -88,11 +88,19 @@ def main(argv: List[str] = None) -> int:
     p.add_argument("--warmup", type=int, default=2)
     p.add_argument("--steps", type=int, default=1, help="steps per timed repeat")
     p.add_argument("--threads", type=int, default=None, help="torch CPU threads (default: torch's)")
-    p.add_argument("--attention", choices=["auto", "fused", "math"], default="auto",
-                   help="attention kernel, as stp-pretrain train --attention (auto: fused on GPU, math on CPU)")
-    p.add_argument("--clock", choices=["wall", "cpu"], default="wall",
-                   help="'cpu' times the process's CPU time, which time spent descheduled on a shared machine does "
-                        "not inflate (use with --threads 1; CPU device only)")
+    p.add_argument(
+        "--attention",
+        choices=["auto", "fused", "math"],
+        default="auto",
+        help="attention kernel, as stp-pretrain train --attention (auto: fused on GPU, math on CPU)",
+    )
+    p.add_argument(
+        "--clock",
+        choices=["wall", "cpu"],
+        default="wall",
+        help="'cpu' times the process's CPU time, which time spent descheduled on a shared machine does "
+        "not inflate (use with --threads 1; CPU device only)",
+    )
     p.add_argument("--no-flops", action="store_true", help="skip the FLOP count")
     p.add_argument("--json", default=None, help="also write the results here")
     args = p.parse_args(argv)
@@ -150,7 +158,7 @@ def main(argv: List[str] = None) -> int:
     times: Dict[str, List[float]] = {k: [] for k in steps}
     order = ["stp", "mae_only"]
     for r in range(args.repeats):
-        for k in (order if r % 2 == 0 else order[::-1]):  # A B, B A, ...
+        for k in order if r % 2 == 0 else order[::-1]:  # A B, B A, ...
             times[k].append(timed(steps[k]))
 
     med = {k: statistics.median(v) for k, v in times.items()}
@@ -161,30 +169,45 @@ def main(argv: List[str] = None) -> int:
     pair_ratios = [a / b for a, b in zip(times["stp"], times["mae_only"])]
     flops = {} if args.no_flops else forward_gflops(model, s)
     result: Dict[str, Any] = {
-        "device": str(device), "cpu": platform.processor() or platform.machine(),
-        "threads": torch.get_num_threads(), "load_avg": load_average(),
-        "torch": torch.__version__, "arch": args.arch, "input_size": s, "batch_size": n,
-        "precision": args.precision, "repeats": args.repeats, "warmup": args.warmup, "clock": args.clock,
+        "device": str(device),
+        "cpu": platform.processor() or platform.machine(),
+        "threads": torch.get_num_threads(),
+        "load_avg": load_average(),
+        "torch": torch.__version__,
+        "arch": args.arch,
+        "input_size": s,
+        "batch_size": n,
+        "precision": args.precision,
+        "repeats": args.repeats,
+        "warmup": args.warmup,
+        "clock": args.clock,
         "attention": "fused" if fused else "math",
         "step_s": {k: [round(x, 4) for x in v] for k, v in times.items()},
         "median_step_s": {k: round(v, 4) for k, v in med.items()},
         "pairs_per_s": {k: round(n / v, 3) for k, v in med.items()},
-        "step_time_ratio": round(ratio, 3), "min_step_s": {k: round(v, 4) for k, v in best.items()},
+        "step_time_ratio": round(ratio, 3),
+        "min_step_s": {k: round(v, 4) for k, v in best.items()},
         "min_step_time_ratio": round(best["stp"] / best["mae_only"], 3),
-        "median_pair_ratio": round(statistics.median(pair_ratios), 3), "paper_flop_ratio": round(PAPER_GFLOPS["stp"] / PAPER_GFLOPS["mae_only"], 3),
-        "goal_ratio": GOAL_RATIO, "meets_goal": ratio <= GOAL_RATIO,
+        "median_pair_ratio": round(statistics.median(pair_ratios), 3),
+        "paper_flop_ratio": round(PAPER_GFLOPS["stp"] / PAPER_GFLOPS["mae_only"], 3),
+        "goal_ratio": GOAL_RATIO,
+        "meets_goal": ratio <= GOAL_RATIO,
         "forward_gflops_per_pair": {k: round(v, 2) for k, v in flops.items()},
         "paper_forward_gflops_per_pair": PAPER_GFLOPS,
     }
-    print(f"STP vs MAE-only training step ({args.arch}, {s}px, batch {n}, {args.precision}, {device}, "
-          f"{result['threads']} threads, {args.clock} clock, {result['attention']} attention, load {result['load_avg']})")
+    print(
+        f"STP vs MAE-only training step ({args.arch}, {s}px, batch {n}, {args.precision}, {device}, "
+        f"{result['threads']} threads, {args.clock} clock, {result['attention']} attention, load {result['load_avg']})"
+    )
     print(f"{'step':10s} {'median s':>9s} {'pairs/s':>9s} {'fwd GFLOP/pair':>15s} {'paper':>7s}")
     for k in steps:
         gf = f"{flops[k]:.2f}" if flops else "-"
         print(f"{k:10s} {med[k]:9.3f} {n / med[k]:9.2f} {gf:>15s} {PAPER_GFLOPS[k]:7.2f}")
-    print(f"step-time ratio STP / MAE-only: {ratio:.3f} from medians, {result['min_step_time_ratio']:.3f} from the "
-          f"fastest repeats, {result['median_pair_ratio']:.3f} median of back-to-back pairs (paper FLOP ratio "
-          f"{result['paper_flop_ratio']}, goal <= {GOAL_RATIO}: {'met' if result['meets_goal'] else 'NOT met'})")
+    print(
+        f"step-time ratio STP / MAE-only: {ratio:.3f} from medians, {result['min_step_time_ratio']:.3f} from the "
+        f"fastest repeats, {result['median_pair_ratio']:.3f} median of back-to-back pairs (paper FLOP ratio "
+        f"{result['paper_flop_ratio']}, goal <= {GOAL_RATIO}: {'met' if result['meets_goal'] else 'NOT met'})"
+    )
     line = json.dumps(result)
     if args.json:
         write_json(args.json, result, indent=None)

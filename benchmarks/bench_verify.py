@@ -89,16 +89,18 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
 
 def report(out: Dict[str, Any]) -> str:
     w = out["warm_load_s"]
-    return "\n".join([
-        f"ViT-B/16 encoder .pth, converted copy {out['converted_mb']:.0f} MB, {out['threads']} threads, "
-        f"load average {out['load_average_before']} -> {out['load_average_after']}",
-        f"cold load (convert + record the hash): {out['cold_convert_s']:.2f} s",
-        f"warm load, STP_HUB_VERIFY=stat (default): {w['stat']:.3f} s",
-        f"warm load, STP_HUB_VERIFY=full:           {w['full']:.3f} s  (+{w['full'] - w['stat']:.3f} s)",
-        f"direct load of a save_pretrained folder (no recorded hash: always scanned): {w['folder']:.3f} s",
-        f"parts: sha256 of the converted file {out['sha256_converted_s']:.3f} s; finiteness scan of the weights "
-        f"{out['finite_scan_s']:.3f} s",
-    ])
+    return "\n".join(
+        [
+            f"ViT-B/16 encoder .pth, converted copy {out['converted_mb']:.0f} MB, {out['threads']} threads, "
+            f"load average {out['load_average_before']} -> {out['load_average_after']}",
+            f"cold load (convert + record the hash): {out['cold_convert_s']:.2f} s",
+            f"warm load, STP_HUB_VERIFY=stat (default): {w['stat']:.3f} s",
+            f"warm load, STP_HUB_VERIFY=full:           {w['full']:.3f} s  (+{w['full'] - w['stat']:.3f} s)",
+            f"direct load of a save_pretrained folder (no recorded hash: always scanned): {w['folder']:.3f} s",
+            f"parts: sha256 of the converted file {out['sha256_converted_s']:.3f} s; finiteness scan of the weights "
+            f"{out['finite_scan_s']:.3f} s",
+        ]
+    )
 
 
 if __name__ == "__main__":

@@ -80,15 +80,24 @@ class PointReachEnv(gymnasium.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
 
-    def __init__(self, size: int = 64, max_steps: int = 20, step_size: float = 0.15, radius: float = 0.15,
-                 target_sigma_px: float = 8.0, dot_sigma_px: float = 2.0) -> None:
+    def __init__(
+        self,
+        size: int = 64,
+        max_steps: int = 20,
+        step_size: float = 0.15,
+        radius: float = 0.15,
+        target_sigma_px: float = 8.0,
+        dot_sigma_px: float = 2.0,
+    ) -> None:
         self.size, self.max_steps, self.step_size, self.radius = size, max_steps, step_size, radius
         self.target_sigma_px, self.dot_sigma_px = target_sigma_px, dot_sigma_px
         self.render_mode = "rgb_array"
-        self.observation_space = spaces.Dict({
-            "image": spaces.Box(0, 255, (size, size, 3), np.uint8),
-            "proprio": spaces.Box(-1.0, 1.0, (2,), np.float32),
-        })
+        self.observation_space = spaces.Dict(
+            {
+                "image": spaces.Box(0, 255, (size, size, 3), np.uint8),
+                "proprio": spaces.Box(-1.0, 1.0, (2,), np.float32),
+            }
+        )
         self.action_space = spaces.Box(-1.0, 1.0, (2,), np.float32)
         self._yy, self._xx = np.mgrid[0:size, 0:size].astype(np.float64)
         self.pos = np.zeros(2)
@@ -97,8 +106,10 @@ class PointReachEnv(gymnasium.Env):
 
     def render(self) -> np.ndarray:
         img = np.full((self.size, self.size, 3), 30.0)
-        for p, sigma, colour in ((self.target, self.target_sigma_px, (230, 40, 40)),
-                                 (self.pos, self.dot_sigma_px, (40, 220, 60))):
+        for p, sigma, colour in (
+            (self.target, self.target_sigma_px, (230, 40, 40)),
+            (self.pos, self.dot_sigma_px, (40, 220, 60)),
+        ):
             x, y = (p + 1.0) / 2.0 * (self.size - 1)
             g = np.exp(-((self._xx - x) ** 2 + (self._yy - y) ** 2) / (2.0 * sigma * sigma))[..., None]
             img = img * (1.0 - g) + np.asarray(colour, dtype=np.float64) * g
@@ -148,14 +159,21 @@ def collect_demos(out_dir: Path, episodes: int, seed: int) -> int:
             actions.append(act)
             obs, _, terminated, truncated, _ = env.step(act)
             done = terminated or truncated
-        np.savez(out_dir / f"episode_{i}.npz", images=np.stack(images), proprio=np.stack(proprio),
-                 actions=np.stack(actions))
+        np.savez(
+            out_dir / f"episode_{i}.npz", images=np.stack(images), proprio=np.stack(proprio), actions=np.stack(actions)
+        )
         steps += len(actions)
     return steps
 
 
-def evaluate(policy: Any, obs_encoder: Any, episodes: int, seed: int, num_envs: int = 10,
-             policy_input: Callable[[np.ndarray], np.ndarray] = lambda o: o) -> float:
+def evaluate(
+    policy: Any,
+    obs_encoder: Any,
+    episodes: int,
+    seed: int,
+    num_envs: int = 10,
+    policy_input: Callable[[np.ndarray], np.ndarray] = lambda o: o,
+) -> float:
     """Success rate of ``policy`` over ``episodes`` episodes, ``num_envs`` at a time in a vector env.
 
     Episode ``i`` uses seed ``seed + i`` whatever ``num_envs`` is.
@@ -184,8 +202,11 @@ def make_encoder(smoke: bool, input_size: int, device: str):
     from stp_hub.registry import ArchConfig, DataConfig
 
     if smoke:
-        enc = build_encoder(ArchConfig(embed_dim=64, depth=2, num_heads=4),
-                            data_config=DataConfig(input_size=(input_size, input_size)), name="tiny-random")
+        enc = build_encoder(
+            ArchConfig(embed_dim=64, depth=2, num_heads=4),
+            data_config=DataConfig(input_size=(input_size, input_size)),
+            name="tiny-random",
+        )
     else:
         enc = load_stp("vit-b16", pretrained=False)
         enc.data_config = dataclasses.replace(enc.data_config, input_size=(input_size, input_size))
@@ -195,24 +216,38 @@ def make_encoder(smoke: bool, input_size: int, device: str):
 
 def parse_args(argv: Optional[Sequence[str]]) -> argparse.Namespace:
     env_smoke = os.environ.get("STP_HUB_SMOKE", "").lower() not in ("", "0", "false", "no")
-    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
-                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--smoke", action="store_true", default=env_smoke,
-                    help="tiny random ViT instead of ViT-B/16 (fast; also STP_HUB_SMOKE=1)")
+    ap = argparse.ArgumentParser(
+        description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    ap.add_argument(
+        "--smoke",
+        action="store_true",
+        default=env_smoke,
+        help="tiny random ViT instead of ViT-B/16 (fast; also STP_HUB_SMOKE=1)",
+    )
     ap.add_argument("--demos", type=int, default=200, help="expert episodes to clone (default 200)")
     ap.add_argument("--eval-episodes", type=int, default=50, help="rollouts to score (default 50)")
     ap.add_argument("--epochs", type=int, default=100, help="BC epochs (CortexBench: 100)")
     ap.add_argument("--frames", type=int, default=1, help="history window (default 1)")
     ap.add_argument("--fuse", choices=("concat", "flare"), default="concat", help="history fusion")
-    ap.add_argument("--input-size", type=int, default=64,
-                    help="encoder input size; the paper's protocol uses 224 (about 12x slower on a CPU)")
-    ap.add_argument("--baselines", action=argparse.BooleanOptionalAction, default=None,
-                    help="also score an untrained and a proprio-only policy (default: on with --smoke)")
+    ap.add_argument(
+        "--input-size",
+        type=int,
+        default=64,
+        help="encoder input size; the paper's protocol uses 224 (about 12x slower on a CPU)",
+    )
+    ap.add_argument(
+        "--baselines",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="also score an untrained and a proprio-only policy (default: on with --smoke)",
+    )
     ap.add_argument("--threshold", type=float, default=SUCCESS_THRESHOLD)
     ap.add_argument("--device", default="auto", help="'cpu', 'cuda' or 'auto'")
     ap.add_argument("--threads", type=int, default=None, help="torch CPU threads")
-    ap.add_argument("--workdir", type=Path, default=None,
-                    help="keep demos and the feature cache here (a rerun reuses both)")
+    ap.add_argument(
+        "--workdir", type=Path, default=None, help="keep demos and the feature cache here (a rerun reuses both)"
+    )
     ap.add_argument("--seed", type=int, default=0)
     args = ap.parse_args(argv)
     if args.baselines is None:
@@ -257,12 +292,15 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
         report = cache.build(demo_dir)
         dataset = cache.dataset(frames=args.frames)
         timings["cache"] = time.perf_counter() - t
-        print(f"feature cache: {len(report.computed)} episodes encoded, {len(report.reused)} reused "
-              f"({workdir / 'features'})")
+        print(
+            f"feature cache: {len(report.computed)} episodes encoded, {len(report.reused)} reused "
+            f"({workdir / 'features'})"
+        )
 
         t = time.perf_counter()
-        obs_encoder = ObservationEncoder(enc, views=1, frames=args.frames, proprio_dim=dataset.proprio_dim,
-                                         fuse=args.fuse)
+        obs_encoder = ObservationEncoder(
+            enc, views=1, frames=args.frames, proprio_dim=dataset.proprio_dim, fuse=args.fuse
+        )
         policy = BatchNormMLP(obs_encoder.output_dim, dataset.action_dim, seed=args.seed)
         losses = train_bc(policy, dataset, args.epochs, fuse=obs_encoder, seed=args.seed, device=args.device)
         timings["train"] = time.perf_counter() - t
@@ -280,10 +318,16 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
             rate_untrained = evaluate(untrained, obs_encoder, args.eval_episodes, eval_seed)
             p = dataset.proprio_dim
             blind = BatchNormMLP(p, dataset.action_dim, seed=args.seed)  # proprio only: no image features
-            train_bc(blind, dataset, args.epochs, fuse=lambda feats, proprio: proprio, seed=args.seed,
-                     device=args.device, progress=False)
-            rate_blind = evaluate(blind, obs_encoder, args.eval_episodes, eval_seed,
-                                  policy_input=lambda o: o[:, -p:])
+            train_bc(
+                blind,
+                dataset,
+                args.epochs,
+                fuse=lambda feats, proprio: proprio,
+                seed=args.seed,
+                device=args.device,
+                progress=False,
+            )
+            rate_blind = evaluate(blind, obs_encoder, args.eval_episodes, eval_seed, policy_input=lambda o: o[:, -p:])
             timings["baselines"] = time.perf_counter() - t
             line += f" untrained_success_rate={rate_untrained:.3f} proprio_only_success_rate={rate_blind:.3f}"
         timings["total"] = time.perf_counter() - t_start

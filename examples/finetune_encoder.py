@@ -39,10 +39,11 @@ def render_dots(n: int, size: int, gen: torch.Generator) -> Tuple[torch.Tensor, 
     """``n`` uint8 images ``(n, 3, size, size)`` with one dot each, and the dot centres in [-1, 1]."""
     radius = max(2.0, size / 24)
     centres = torch.rand(n, 2, generator=gen) * (size - 4 * radius) + 2 * radius  # (x, y) in pixels
-    ys, xs = torch.meshgrid(torch.arange(size, dtype=torch.float32), torch.arange(size, dtype=torch.float32),
-                            indexing="ij")
+    ys, xs = torch.meshgrid(
+        torch.arange(size, dtype=torch.float32), torch.arange(size, dtype=torch.float32), indexing="ij"
+    )
     d2 = (xs[None] - centres[:, 0, None, None]) ** 2 + (ys[None] - centres[:, 1, None, None]) ** 2
-    dot = torch.sigmoid((radius ** 2 - d2) / radius)  # soft-edged disc, (n, H, W)
+    dot = torch.sigmoid((radius**2 - d2) / radius)  # soft-edged disc, (n, H, W)
     background = 0.35 + 0.1 * torch.rand(n, 3, size, size, generator=gen)
     colour = torch.tensor([1.0, 0.85, 0.1]).view(1, 3, 1, 1)
     img = background * (1 - dot[:, None]) + colour * dot[:, None]
@@ -73,8 +74,12 @@ def build(args: argparse.Namespace):
 
     if args.smoke:
         size = 96
-        enc = build_encoder(ArchConfig(embed_dim=64, depth=2, num_heads=4), name="smoke-tiny",
-                            data_config=DataConfig(input_size=(size, size)), device=args.device)
+        enc = build_encoder(
+            ArchConfig(embed_dim=64, depth=2, num_heads=4),
+            name="smoke-tiny",
+            data_config=DataConfig(input_size=(size, size)),
+            device=args.device,
+        )
     else:
         enc = load_stp(args.model, device=args.device)
         size = enc.data_config.input_size[0]
@@ -105,8 +110,12 @@ def main(argv=None) -> int:
     p.add_argument("--bf16", action="store_true", help="bf16 autocast for the forward pass")
     p.add_argument("--grad-checkpointing", action="store_true")
     p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--threads", type=int, default=None,
-                   help="torch CPU threads (default: torch's; 1 is fastest for the tiny smoke model on a busy machine)")
+    p.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads (default: torch's; 1 is fastest for the tiny smoke model on a busy machine)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     args = p.parse_args(argv)
     steps = args.steps if args.steps is not None else (60 if args.smoke else 300)
@@ -167,8 +176,9 @@ def main(argv=None) -> int:
     out = Path(args.out)
     enc_dir = out / "encoder"
     enc.save_pretrained(enc_dir)
-    save_safetensors_atomic({k: v.detach().cpu() for k, v in head.state_dict().items()},
-                            out / "policy_head.safetensors", {"format": "pt"})
+    save_safetensors_atomic(
+        {k: v.detach().cpu() for k, v in head.state_dict().items()}, out / "policy_head.safetensors", {"format": "pt"}
+    )
 
     reloaded = load_stp(enc_dir, device=args.device)
     mine = {k: v.detach().cpu() for k, v in enc.state_dict().items()}
@@ -180,13 +190,21 @@ def main(argv=None) -> int:
 
     k = max(1, min(5, steps // 4))
     summary: Dict[str, object] = {
-        "smoke": args.smoke, "steps": steps, "eval_loss_before": eval_before, "eval_loss_after": eval_after,
-        "train_loss_first": sum(losses[:k]) / k, "train_loss_last": sum(losses[-k:]) / k,
-        "encoder_dir": str(enc_dir), "head_file": str(out / "policy_head.safetensors"),
-        "reload_bit_identical": bool(bit_identical), "reload_same_output": bool(same_output),
+        "smoke": args.smoke,
+        "steps": steps,
+        "eval_loss_before": eval_before,
+        "eval_loss_after": eval_after,
+        "train_loss_first": sum(losses[:k]) / k,
+        "train_loss_last": sum(losses[-k:]) / k,
+        "encoder_dir": str(enc_dir),
+        "head_file": str(out / "policy_head.safetensors"),
+        "reload_bit_identical": bool(bit_identical),
+        "reload_same_output": bool(same_output),
     }
-    print(f"eval MSE {eval_before:.4f} -> {eval_after:.4f}; saved to {out}; reload bit-identical: {bit_identical}",
-          file=sys.stderr)
+    print(
+        f"eval MSE {eval_before:.4f} -> {eval_after:.4f}; saved to {out}; reload bit-identical: {bit_identical}",
+        file=sys.stderr,
+    )
     print(json.dumps(summary))
     return 0 if bit_identical and same_output else 1
 

@@ -90,25 +90,70 @@ def main(argv=None) -> int:
         size = 64
         demos = make_smoke_demos(work / "demos", size=size)
         init = make_smoke_init(work / "init_stp.pth", size)
-        cfg = TrainConfig(data=str(demos), out=str(work / "run"), arch="tiny", input_size=size, init=str(init),
-                          epochs=20, warmup_epochs=2, batch_size=8, lr=2e-3, interval=4, sampling="fixed",
-                          num_workers=0, save_every=20, log_every=1, precision="fp32", progress=False,
-                          tensorboard=False)
+        cfg = TrainConfig(
+            data=str(demos),
+            out=str(work / "run"),
+            arch="tiny",
+            input_size=size,
+            init=str(init),
+            epochs=20,
+            warmup_epochs=2,
+            batch_size=8,
+            lr=2e-3,
+            interval=4,
+            sampling="fixed",
+            num_workers=0,
+            save_every=20,
+            log_every=1,
+            precision="fp32",
+            progress=False,
+            tensorboard=False,
+        )
     else:
         if not args.demos:
             p.error("--demos is required (or use --smoke)")
         work = Path(args.out or "runs/post_pretrain")
         r = PAPER_RECIPES[args.env]
         accum = max(1, r["effective_batch"] // args.batch_size)
-        cfg = TrainConfig(data=args.demos, out=str(work / "run"), arch="vit-b16", init=args.init, input_size=224,
-                          epochs=r["epochs"], warmup_epochs=r["warmup_epochs"], effective_batch=r["effective_batch"],
-                          accum_iter=accum, interval=r["interval"], sampling="fixed", num_workers=args.num_workers)
-        print("multi-GPU equivalent: torchrun --nproc_per_node N -m stp_hub.pretrain train "
-              + " ".join(shlex.quote(x) for x in ["--data", args.demos, "--out", cfg.out, "--init", args.init,
-                                                   "--epochs", str(r["epochs"]), "--warmup-epochs",
-                                                   str(r["warmup_epochs"]), "--effective-batch",
-                                                   str(r["effective_batch"]), "--interval", str(r["interval"]),
-                                                   "--sampling", "fixed"]), file=sys.stderr)
+        cfg = TrainConfig(
+            data=args.demos,
+            out=str(work / "run"),
+            arch="vit-b16",
+            init=args.init,
+            input_size=224,
+            epochs=r["epochs"],
+            warmup_epochs=r["warmup_epochs"],
+            effective_batch=r["effective_batch"],
+            accum_iter=accum,
+            interval=r["interval"],
+            sampling="fixed",
+            num_workers=args.num_workers,
+        )
+        print(
+            "multi-GPU equivalent: torchrun --nproc_per_node N -m stp_hub.pretrain train "
+            + " ".join(
+                shlex.quote(x)
+                for x in [
+                    "--data",
+                    args.demos,
+                    "--out",
+                    cfg.out,
+                    "--init",
+                    args.init,
+                    "--epochs",
+                    str(r["epochs"]),
+                    "--warmup-epochs",
+                    str(r["warmup_epochs"]),
+                    "--effective-batch",
+                    str(r["effective_batch"]),
+                    "--interval",
+                    str(r["interval"]),
+                    "--sampling",
+                    "fixed",
+                ]
+            ),
+            file=sys.stderr,
+        )
 
     summary = train(cfg)
     losses = [h["loss"] for h in summary["history"]]
@@ -119,9 +164,13 @@ def main(argv=None) -> int:
     feats = enc.extract(np.asarray(frames), batch_size=8)
     k = min(3, len(losses))
     result = {
-        "steps": summary["steps"], "initial_loss": float(np.mean(losses[:k])), "final_loss": float(np.mean(losses[-k:])),
-        "features_shape": list(feats.shape), "features_finite": bool(torch.isfinite(feats).all()),
-        "run_dir": summary["run_dir"], "encoder_dir": exported["out_dir"],
+        "steps": summary["steps"],
+        "initial_loss": float(np.mean(losses[:k])),
+        "final_loss": float(np.mean(losses[-k:])),
+        "features_shape": list(feats.shape),
+        "features_finite": bool(torch.isfinite(feats).all()),
+        "run_dir": summary["run_dir"],
+        "encoder_dir": exported["out_dir"],
     }
     print(json.dumps(result))
     return 0

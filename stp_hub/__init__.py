@@ -39,15 +39,31 @@ _LAZY = {
 }
 
 __all__ = [
-    "load_stp", "save_pretrained", "convert", "list_models", "get_variant", "register_variant",
-    "STPEncoder", "build_encoder", "Preprocessor", "preprocess",
-    "STPHubError", "UnknownModelError", "NoPretrainedWeightsError", "CheckpointError",
-    "WeightsUnavailableError", "DownloadVerificationError", "InvalidSourceError", "SourceNotFoundError",
-    "parse_source", "register_timm", "__version__",
+    "load_stp",
+    "save_pretrained",
+    "convert",
+    "list_models",
+    "get_variant",
+    "register_variant",
+    "STPEncoder",
+    "build_encoder",
+    "Preprocessor",
+    "preprocess",
+    "STPHubError",
+    "UnknownModelError",
+    "NoPretrainedWeightsError",
+    "CheckpointError",
+    "WeightsUnavailableError",
+    "DownloadVerificationError",
+    "InvalidSourceError",
+    "SourceNotFoundError",
+    "parse_source",
+    "register_timm",
+    "__version__",
 ]
 
 
-__getattr__, __dir__ = lazy_attributes('stp_hub', _LAZY, globals())
+__getattr__, __dir__ = lazy_attributes("stp_hub", _LAZY, globals())
 
 
 def register_timm() -> None:

@@ -139,8 +139,9 @@ def exclusive_output(path: PathLike) -> Iterator[Path]:
         except OSError:
             holder = _lock_holder(fd)
             os.close(fd)
-            raise OutputBusyError(f"{path} is being written by another process{holder}; wait for it to finish "
-                                    "or choose another output") from None
+            raise OutputBusyError(
+                f"{path} is being written by another process{holder}; wait for it to finish or choose another output"
+            ) from None
         try:  # the file we locked may have been unlinked by a previous holder: lock the current one
             same = os.fstat(fd).st_ino == os.stat(lock).st_ino
         except FileNotFoundError:

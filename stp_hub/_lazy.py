@@ -6,8 +6,9 @@ import importlib
 from typing import Any, Callable, Dict, List, MutableMapping, Tuple
 
 
-def lazy_attributes(package: str, names: Dict[str, str], namespace: MutableMapping[str, Any]
-                    ) -> Tuple[Callable[[str], Any], Callable[[], List[str]]]:
+def lazy_attributes(
+    package: str, names: Dict[str, str], namespace: MutableMapping[str, Any]
+) -> Tuple[Callable[[str], Any], Callable[[], List[str]]]:
     """``(__getattr__, __dir__)`` for ``package``: each name is imported from its module on first use."""
 
     def __getattr__(name: str) -> Any:

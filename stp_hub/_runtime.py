@@ -30,9 +30,14 @@ from .errors import DeviceUnavailableError, InvalidInputError, InvalidInputTypeE
 DTypeLike = Union[str, torch.dtype, None]
 
 _DTYPE_ALIASES: Dict[str, torch.dtype] = {
-    "fp32": torch.float32, "float32": torch.float32, "float": torch.float32,
-    "bf16": torch.bfloat16, "bfloat16": torch.bfloat16,
-    "fp16": torch.float16, "float16": torch.float16, "half": torch.float16,
+    "fp32": torch.float32,
+    "float32": torch.float32,
+    "float": torch.float32,
+    "bf16": torch.bfloat16,
+    "bfloat16": torch.bfloat16,
+    "fp16": torch.float16,
+    "float16": torch.float16,
+    "half": torch.float16,
 }
 
 
@@ -126,9 +131,14 @@ class TensorMemo(Generic[T]):
 
     def get(self, sources: Sequence[torch.Tensor], build: Callable[[], T], extra: Any = None) -> T:
         stamps = tuple(_stamp(t) for t in sources)
-        if (self._value is not None and extra == self._extra and len(sources) == len(self._sources)
-                and all(a is b for a, b in zip(sources, self._sources)) and stamps == self._stamps
-                and None not in stamps):
+        if (
+            self._value is not None
+            and extra == self._extra
+            and len(sources) == len(self._sources)
+            and all(a is b for a, b in zip(sources, self._sources))
+            and stamps == self._stamps
+            and None not in stamps
+        ):
             return self._value
         value = build()
         if None in stamps:
@@ -162,12 +172,15 @@ def check_device(spec: Union[str, torch.device, None]) -> Optional[torch.device]
         raise InvalidInputError(f"device {spec!r} is not a device; use e.g. 'cpu', 'cuda', 'cuda:1' or 'mps'") from None
     if dev.type == "cuda":
         if not torch.cuda.is_available():
-            raise DeviceUnavailableError(f"device {str(spec)!r}: CUDA is not available on this machine (torch "
-                                         f"{torch.__version__}); use 'cpu', or install a CUDA build of torch")
+            raise DeviceUnavailableError(
+                f"device {str(spec)!r}: CUDA is not available on this machine (torch "
+                f"{torch.__version__}); use 'cpu', or install a CUDA build of torch"
+            )
         n = torch.cuda.device_count()
         if dev.index is not None and dev.index >= n:
-            raise DeviceUnavailableError(f"device {str(spec)!r}: this machine has {n} CUDA device(s) "
-                                         f"(cuda:0 to cuda:{n - 1})")
+            raise DeviceUnavailableError(
+                f"device {str(spec)!r}: this machine has {n} CUDA device(s) (cuda:0 to cuda:{n - 1})"
+            )
     elif dev.type == "mps":
         mps = getattr(torch.backends, "mps", None)
         if not (mps is not None and mps.is_available()):
@@ -194,8 +207,9 @@ def positive_int(value: Any, name: str, *, allow_none: bool = False) -> Optional
     if value is None and allow_none:
         return None
     if isinstance(value, (bool, float)) or not hasattr(value, "__index__"):
-        raise InvalidInputTypeError(f"{name} must be an integer >= 1{' or None' if allow_none else ''}, "
-                                    f"got {value!r} ({type(value).__name__})")
+        raise InvalidInputTypeError(
+            f"{name} must be an integer >= 1{' or None' if allow_none else ''}, got {value!r} ({type(value).__name__})"
+        )
     n = operator.index(value)
     if n < 1:
         raise InvalidInputError(f"{name} must be >= 1, got {n}")

@@ -62,7 +62,7 @@ def cls_attention(enc: Any, x: torch.Tensor) -> torch.Tensor:
     x = enc.check_input(x)
     gh, gw = x.shape[-2] // enc.patch_size, x.shape[-1] // enc.patch_size
     probs = last_block_attention(enc, x)
-    row = probs[:, :, 0, enc.num_prefix_tokens:].mean(dim=1)  # (N, L)
+    row = probs[:, :, 0, enc.num_prefix_tokens :].mean(dim=1)  # (N, L)
     return row.reshape(x.shape[0], gh, gw)
 
 
@@ -81,8 +81,9 @@ def _as_rgb_array(image: Any) -> np.ndarray:
     return arr
 
 
-def overlay(image: Any, attn: Union[torch.Tensor, np.ndarray], *, alpha: float = 0.6,
-            color: Sequence[int] = YELLOW) -> Any:
+def overlay(
+    image: Any, attn: Union[torch.Tensor, np.ndarray], *, alpha: float = 0.6, color: Sequence[int] = YELLOW
+) -> Any:
     """The picture: the image dimmed, with attention as yellow light on top (a ``PIL.Image``).
 
     ``attn`` is one ``(h, w)`` map (e.g. ``cls_attention(enc, x)[0]``). It is upsampled
@@ -96,8 +97,9 @@ def overlay(image: Any, attn: Union[torch.Tensor, np.ndarray], *, alpha: float =
     rgb = _as_rgb_array(image)
     a = torch.as_tensor(np.asarray(attn) if not isinstance(attn, torch.Tensor) else attn).detach().float().cpu()
     if a.ndim != 2:
-        raise InvalidInputError(f"overlay expects one (h, w) attention map, got shape {tuple(a.shape)}; "
-                         "pass cls_attention(enc, x)[i]")
+        raise InvalidInputError(
+            f"overlay expects one (h, w) attention map, got shape {tuple(a.shape)}; pass cls_attention(enc, x)[i]"
+        )
     up = F.interpolate(a[None, None], size=rgb.shape[:2], mode="bilinear", align_corners=False)[0, 0]
     lo, hi = up.min(), up.max()
     heat = ((up - lo) / (hi - lo)) if hi > lo else torch.zeros_like(up)

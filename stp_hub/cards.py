@@ -48,8 +48,7 @@ from .errors import InvalidSourceError
 from .registry import ENV_REPO_ID, ArchConfig, get_variant, is_registered
 from .sources import HF_HUB_PREFIX, FileSource, FolderSource, HubRepoSource, is_hub_repo_id, parse_source
 
-__all__ = ["render_model_card", "card_path", "available_cards", "encoder_param_count", "hub_repo_id",
-           "CITATION_BIBTEX"]
+__all__ = ["render_model_card", "card_path", "available_cards", "encoder_param_count", "hub_repo_id", "CITATION_BIBTEX"]
 
 _PACKAGE_DIR = Path(__file__).resolve().parent
 _PACKAGED_CARDS = _PACKAGE_DIR / "_cards"
@@ -189,8 +188,12 @@ def hub_repo_id(source: Optional[str]) -> Optional[str]:
         return None
     if isinstance(parsed, HubRepoSource):
         return parsed.repo_id
-    if isinstance(parsed, (FileSource, FolderSource)) or s.startswith(("/", ".", "~", "\\")) or "\\" in s \
-            or re.match(r"^[A-Za-z]:", s):
+    if (
+        isinstance(parsed, (FileSource, FolderSource))
+        or s.startswith(("/", ".", "~", "\\"))
+        or "\\" in s
+        or re.match(r"^[A-Za-z]:", s)
+    ):
         return None  # a local path: never published in a card
     m = _HUB_FILE.match(s)
     return m.group(1) if m and is_hub_repo_id(m.group(1)) else None

@@ -88,12 +88,23 @@ def _is_safetensors(path: Path) -> bool:
 #: What a cast load (``read_checkpoint(..., dtype=)``) keeps in float32: the fixed sin-cos tables,
 #: which are checked against the formula and which the encoder keeps exact whatever its dtype.
 FIXED_FP32_TENSORS = frozenset({"pos_embed", "decoder_pos_embed"})
-_ST_DTYPES = {"F64": torch.float64, "F32": torch.float32, "BF16": torch.bfloat16, "F16": torch.float16,
-              "I64": torch.int64, "I32": torch.int32, "I16": torch.int16, "I8": torch.int8, "U8": torch.uint8,
-              "BOOL": torch.bool}
+_ST_DTYPES = {
+    "F64": torch.float64,
+    "F32": torch.float32,
+    "BF16": torch.bfloat16,
+    "F16": torch.float16,
+    "I64": torch.int64,
+    "I32": torch.int32,
+    "I16": torch.int16,
+    "I8": torch.int8,
+    "U8": torch.uint8,
+    "BOOL": torch.bool,
+}
 
 
-def _load_safetensors(path: Path, dtype: Optional[torch.dtype] = None) -> Tuple[Dict[str, torch.Tensor], Dict[str, str]]:
+def _load_safetensors(
+    path: Path, dtype: Optional[torch.dtype] = None
+) -> Tuple[Dict[str, torch.Tensor], Dict[str, str]]:
     from safetensors import SafetensorError, safe_open
     from safetensors.torch import load_file
 
@@ -175,7 +186,9 @@ def _meta_config(meta: Mapping[str, str], key: str, cls: Any, path: Path) -> Any
         _check_fields(value, cls)
         return cls.from_dict(value)
     except (TypeError, ValueError, ZeroDivisionError) as e:
-        raise CheckpointError(f"{path}: its '{key}' metadata is invalid ({e}); re-convert it with stp-hub convert") from None
+        raise CheckpointError(
+            f"{path}: its '{key}' metadata is invalid ({e}); re-convert it with stp-hub convert"
+        ) from None
 
 
 def _from_container(obj: Any, path: Path) -> Checkpoint:
@@ -206,8 +219,9 @@ def _from_container(obj: Any, path: Path) -> Checkpoint:
     if not_tensors:
         raise CheckpointError(f"{path}: state dict entries that are not tensors: {not_tensors[:5]}")
     if not sd:
-        raise CheckpointError(f"{path} holds no tensors (an empty state dict): it is not a weight file; "
-                              "download or convert it again")
+        raise CheckpointError(
+            f"{path} holds no tensors (an empty state dict): it is not a weight file; download or convert it again"
+        )
     sd = strip_wrapper_prefixes(sd)
     arch = _arch_from_metadata(meta, sd, path) if any(k in meta for k in _META_FIELDS) else None
     if arch is not None:
@@ -229,8 +243,9 @@ def _arch_from_metadata(meta: Mapping[str, Any], sd: Mapping[str, torch.Tensor],
     stated: Dict[str, int] = {}
     for name in _META_FIELDS:
         if name not in meta:
-            raise CheckpointError(f"{path}: its metadata has {', '.join(k for k in _META_FIELDS if k in meta)} but "
-                                  f"no '{name}'; {fix}")
+            raise CheckpointError(
+                f"{path}: its metadata has {', '.join(k for k in _META_FIELDS if k in meta)} but no '{name}'; {fix}"
+            )
         v = meta[name]
         if isinstance(v, bool) or not isinstance(v, int) or v < 1:
             raise CheckpointError(f"{path}: its metadata field '{name}' is {v!r}, not a positive integer; {fix}")
@@ -248,25 +263,37 @@ def _arch_from_metadata(meta: Mapping[str, Any], sd: Mapping[str, torch.Tensor],
             detail = ""
             if name == "depth":
                 missing = [i for i in range(stated["depth"]) if i not in blocks]
-                detail = (f" (blocks.{missing[0]}.* {'and more are' if len(missing) > 1 else 'is'} missing)"
-                          if missing else f" (it holds blocks {blocks[0]}-{blocks[-1]})")
-            raise CheckpointError(f"{path}: its metadata says {name}={stated[name]}, but its tensors hold "
-                                  f"{name}={value}{detail}; {fix}")
+                detail = (
+                    f" (blocks.{missing[0]}.* {'and more are' if len(missing) > 1 else 'is'} missing)"
+                    if missing
+                    else f" (it holds blocks {blocks[0]}-{blocks[-1]})"
+                )
+            raise CheckpointError(
+                f"{path}: its metadata says {name}={stated[name]}, but its tensors hold {name}={value}{detail}; {fix}"
+            )
     try:
-        return ArchConfig(embed_dim=stated["embed_dim"], depth=stated["depth"], num_heads=stated["num_heads"],
-                          patch_size=stated["patch_size"],
-                          mlp_ratio=found.mlp_ratio if found else 4.0, qkv_bias=found.qkv_bias if found else True,
-                          img_size=found.img_size if found else 224)
+        return ArchConfig(
+            embed_dim=stated["embed_dim"],
+            depth=stated["depth"],
+            num_heads=stated["num_heads"],
+            patch_size=stated["patch_size"],
+            mlp_ratio=found.mlp_ratio if found else 4.0,
+            qkv_bias=found.qkv_bias if found else True,
+            img_size=found.img_size if found else 224,
+        )
     except ValueError as e:  # e.g. num_heads does not divide embed_dim
-        raise CheckpointError(f"{path}: its metadata field 'num_heads' or 'embed_dim' is inconsistent ({e}); "
-                              f"{fix}") from None
+        raise CheckpointError(
+            f"{path}: its metadata field 'num_heads' or 'embed_dim' is inconsistent ({e}); {fix}"
+        ) from None
 
 
 def _read_stp_hub_dir(path: Path, dtype: Optional[torch.dtype] = None) -> Checkpoint:
     weights, config = path / WEIGHTS_NAME, path / CONFIG_NAME
     if not weights.is_file():
-        raise CheckpointError(f"{path} is a directory without {WEIGHTS_NAME}: expected stp_hub's format "
-                              f"({CONFIG_NAME} + {WEIGHTS_NAME}), as written by stp_hub.save_pretrained")
+        raise CheckpointError(
+            f"{path} is a directory without {WEIGHTS_NAME}: expected stp_hub's format "
+            f"({CONFIG_NAME} + {WEIGHTS_NAME}), as written by stp_hub.save_pretrained"
+        )
     cfg: Dict[str, Any] = {}
     if config.is_file():
         try:
@@ -313,19 +340,23 @@ def _config_entry(stp: Mapping[str, Any], key: str, cls: Any, config: Path) -> A
         return None
     value = stp[key]
     if not isinstance(value, dict):
-        raise CheckpointError(f"{config}: stp_hub.{key} must be an object, got {value!r}; "
-                              "re-save the model with save_pretrained (or stp-hub convert)")
+        raise CheckpointError(
+            f"{config}: stp_hub.{key} must be an object, got {value!r}; "
+            "re-save the model with save_pretrained (or stp-hub convert)"
+        )
     try:
         _check_fields(value, cls)
         return cls.from_dict(value)
     except (TypeError, ValueError, KeyError, ZeroDivisionError) as e:
-        raise CheckpointError(f"{config}: stp_hub.{key} is invalid ({e}); "
-                              "re-save the model with save_pretrained (or stp-hub convert)") from None
+        raise CheckpointError(
+            f"{config}: stp_hub.{key} is invalid ({e}); re-save the model with save_pretrained (or stp-hub convert)"
+        ) from None
 
 
 # ---------------------------------------------------------------------------- checking
-def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None, *,
-                       check_values: bool = True) -> Tuple[Dict[str, torch.Tensor], ArchConfig]:
+def encoder_state_dict(
+    ckpt: Checkpoint, arch: Optional[ArchConfig] = None, *, check_values: bool = True
+) -> Tuple[Dict[str, torch.Tensor], ArchConfig]:
     """The checked encoder tensors of a checkpoint (decoders dropped) and its architecture.
 
     Keys and shapes are checked strictly against the encoder layout; the stored position
@@ -343,8 +374,9 @@ def encoder_state_dict(ckpt: Checkpoint, arch: Optional[ArchConfig] = None, *,
         raise CheckpointError(_layout_message(ckpt, describe_problems(missing, unexpected, bad), arch))
     bad_dtype = [k for k, v in enc.items() if not v.is_floating_point()]
     if bad_dtype:
-        raise CheckpointError(f"{ckpt.path}: tensors must be floating point, found {enc[bad_dtype[0]].dtype} "
-                              f"in {bad_dtype[:3]}")
+        raise CheckpointError(
+            f"{ckpt.path}: tensors must be floating point, found {enc[bad_dtype[0]].dtype} in {bad_dtype[:3]}"
+        )
     if check_values:  # skipped only for stp_hub's own hash-verified conversions, scanned when written
         check_finite(enc, ckpt.path)
     check_pos_embed(enc["pos_embed"], arch, where=str(ckpt.path))
@@ -366,8 +398,11 @@ def _arch_of_bare(ckpt: Checkpoint, enc: Mapping[str, torch.Tensor]) -> ArchConf
         found = infer_arch(enc, guess_heads=True)
     except KeyError as e:
         raise CheckpointError(_layout_message(ckpt, e.args[0] if e.args else str(e), None)) from None
-    same = [v.arch for v in _VARIANTS.values() if (v.arch.embed_dim, v.arch.patch_size) ==
-            (found.embed_dim, found.patch_size)]
+    same = [
+        v.arch
+        for v in _VARIANTS.values()
+        if (v.arch.embed_dim, v.arch.patch_size) == (found.embed_dim, found.patch_size)
+    ]
     exact = [a for a in same if a.depth == found.depth]
     if exact or same:
         return (exact or same)[0]
@@ -389,13 +424,16 @@ def check_finite(sd: Mapping[str, torch.Tensor], where: Any) -> None:
         lo, hi = torch.aminmax(v.detach())  # one pass, no mask: NaN propagates, Inf shows as an extreme
         if not (bool(torch.isfinite(lo)) and bool(torch.isfinite(hi))):
             n = int((~torch.isfinite(v)).sum())
-            raise CheckpointError(f"{where}: tensor '{k}' holds {n} non-finite value(s) (NaN or Inf) of "
-                                  f"{v.numel()}; the weights are damaged (training diverged, or the file is "
-                                  "corrupt). Weights must be finite: use another checkpoint or download it again.")
+            raise CheckpointError(
+                f"{where}: tensor '{k}' holds {n} non-finite value(s) (NaN or Inf) of "
+                f"{v.numel()}; the weights are damaged (training diverged, or the file is "
+                "corrupt). Weights must be finite: use another checkpoint or download it again."
+            )
 
 
-def check_pos_embed(stored: torch.Tensor, arch: ArchConfig, where: str = "checkpoint",
-                    key: str = "pos_embed", dim: Optional[int] = None) -> None:
+def check_pos_embed(
+    stored: torch.Tensor, arch: ArchConfig, where: str = "checkpoint", key: str = "pos_embed", dim: Optional[int] = None
+) -> None:
     table = sincos_pos_table(*arch.grid_size, dim or arch.embed_dim)
     atol = POS_EMBED_ATOL
     if stored.is_floating_point() and stored.dtype != torch.float32:
@@ -413,15 +451,18 @@ def check_pos_embed(stored: torch.Tensor, arch: ArchConfig, where: str = "checkp
 
 def _layout_message(ckpt: Checkpoint, problems: str, arch: Optional[ArchConfig]) -> str:
     n = len(ckpt.state_dict)
-    shape = (f"ViT with embed_dim={arch.embed_dim}, depth={arch.depth}, patch={arch.patch_size}"
-             if arch else "an STP ViT")
+    shape = (
+        f"ViT with embed_dim={arch.embed_dim}, depth={arch.depth}, patch={arch.patch_size}" if arch else "an STP ViT"
+    )
     if arch is not None and ckpt.metadata.get("_arch_from"):
         shape += f" (as stated by {ckpt.metadata['_arch_from']})"
-    return (f"{ckpt.path} does not match the STP encoder layout expected for {shape} "
-            f"(container '{ckpt.container}', {n} tensors): {problems}. Expected the published key layout "
-            "(encoder: cls_token, pos_embed, patch_embed.proj.*, blocks.N.*, norm.*; the full files add "
-            "decoder_* and mask_token). If this is another architecture, pass arch=... or use the matching "
-            "model name.")
+    return (
+        f"{ckpt.path} does not match the STP encoder layout expected for {shape} "
+        f"(container '{ckpt.container}', {n} tensors): {problems}. Expected the published key layout "
+        "(encoder: cls_token, pos_embed, patch_embed.proj.*, blocks.N.*, norm.*; the full files add "
+        "decoder_* and mask_token). If this is another architecture, pass arch=... or use the matching "
+        "model name."
+    )
 
 
 def check_full_layout(ckpt: Checkpoint, arch: ArchConfig, dec: DecoderConfig = DecoderConfig()) -> None:

@@ -27,8 +27,9 @@ class CLIError(Exception):
 
 
 # ---------------------------------------------------------------------------- helpers
-def checked_out_path(out: str, suffixes: Sequence[str], force: bool, *, also: Sequence[Path] = (),
-                     error: type = CLIError) -> Path:
+def checked_out_path(
+    out: str, suffixes: Sequence[str], force: bool, *, also: Sequence[Path] = (), error: type = CLIError
+) -> Path:
     """``--out`` checked before any work: an allowed suffix, and nothing there (with ``also``,
     e.g. a sidecar file) unless ``--force``. Raises ``error`` with the fix in its message."""
     path = Path(out)
@@ -78,8 +79,9 @@ def write_features(out: Path, feats: Any, files: Sequence[str], meta: Dict[str, 
         fsync_dir(out.parent)
         return [out, sidecar]
     if suffix == ".safetensors":
-        save_safetensors_atomic({"features": feats}, out,
-                                {"files": json.dumps(list(files)), **{k: json.dumps(v) for k, v in meta.items()}})
+        save_safetensors_atomic(
+            {"features": feats}, out, {"files": json.dumps(list(files)), **{k: json.dumps(v) for k, v in meta.items()}}
+        )
     elif suffix == ".pt":
         buf = io.BytesIO()
         torch.save({"features": feats, **record}, buf)
@@ -122,8 +124,7 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 
 def _load_kwargs(args: argparse.Namespace) -> Dict[str, Any]:
-    return {"revision": args.revision, "repo_id": args.repo_id,
-            "local_files_only": True if args.offline else None}
+    return {"revision": args.revision, "repo_id": args.repo_id, "local_files_only": True if args.offline else None}
 
 
 def cmd_extract(args: argparse.Namespace) -> int:
@@ -168,14 +169,18 @@ def _extract_locked(args: argparse.Namespace, out: Path, files: List[Path], side
     bar = tqdm(total=len(files), desc="extract", unit="img", disable=args.quiet or None)
     try:
         for i in range(0, len(files), args.batch_size):
-            chunk = files[i:i + args.batch_size]
+            chunk = files[i : i + args.batch_size]
             feats.append(enc.extract([load_image(f) for f in chunk], batch_size=args.batch_size))
             bar.update(len(chunk))
     finally:
         bar.close()
     result = torch.cat(feats, 0)
-    meta = {"model": args.model, "identity": enc.source_info.get("identity", ""),
-            "data_config": enc.data_config.to_dict(), "dtype": str(enc.dtype).replace("torch.", "")}
+    meta = {
+        "model": args.model,
+        "identity": enc.source_info.get("identity", ""),
+        "data_config": enc.data_config.to_dict(),
+        "dtype": str(enc.dtype).replace("torch.", ""),
+    }
     if not args.force:  # checked again at the commit: the output may have appeared meanwhile
         checked_out_path(str(out), OUT_FORMATS, False, also=sidecar)
     try:
@@ -183,8 +188,10 @@ def _extract_locked(args: argparse.Namespace, out: Path, files: List[Path], side
     except OSError as e:  # a full disk, a quota, a file-size limit: the old output (if any) is intact
         raise CLIError(f"cannot write {out}: {e.strerror or e}; nothing was changed there") from None
     if not args.quiet:
-        print(f"wrote {tuple(result.shape)} features of {len(files)} images to "
-              f"{', '.join(str(w) for w in written)}", file=sys.stderr)
+        print(
+            f"wrote {tuple(result.shape)} features of {len(files)} images to {', '.join(str(w) for w in written)}",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -229,13 +236,25 @@ def cmd_export_onnx(args: argparse.Namespace) -> int:
     parse_source(args.name)  # a bad spec fails before the torch import
     from .export import export_onnx  # torch and the exporter only now
 
-    res = export_onnx(args.name, out, dynamic_batch=args.dynamic_batch, opset=args.opset,
-                      batch_size=args.batch_size, overwrite=args.force, check=not args.no_check,
-                      **_load_kwargs(args))
-    checked = ("not checked (install onnxruntime to compare with torch)" if res.max_abs_diff is None
-               else f"max |onnxruntime - torch| = {res.max_abs_diff:.2g}")
-    print(f"wrote {out}: input {INPUT_DOC} {tuple(res.input_shape)} -> [CLS] (N, {res.embed_dim}); {checked}",
-          file=sys.stderr)
+    res = export_onnx(
+        args.name,
+        out,
+        dynamic_batch=args.dynamic_batch,
+        opset=args.opset,
+        batch_size=args.batch_size,
+        overwrite=args.force,
+        check=not args.no_check,
+        **_load_kwargs(args),
+    )
+    checked = (
+        "not checked (install onnxruntime to compare with torch)"
+        if res.max_abs_diff is None
+        else f"max |onnxruntime - torch| = {res.max_abs_diff:.2g}"
+    )
+    print(
+        f"wrote {out}: input {INPUT_DOC} {tuple(res.input_shape)} -> [CLS] (N, {res.embed_dim}); {checked}",
+        file=sys.stderr,
+    )
     return 0
 
 
@@ -317,7 +336,7 @@ class OneLineParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> "NoReturn":
         prog = self.prog.split()[0]
-        where = self.prog[len(prog):].strip()
+        where = self.prog[len(prog) :].strip()
         hint = f" (see {self.prog} --help)"
         self.exit(2, f"{prog}: error: {where + ': ' if where else ''}{' '.join(message.split())}{hint}\n")
 
@@ -344,8 +363,16 @@ def _on_sigterm(signum: int, frame: Any) -> None:
     raise _Terminated()
 
 
-def run_main(prog: str, func: Any, args: argparse.Namespace, *, interrupted: str,
-             handled: tuple = (), handled_code: int = 1, error_code: int = 1) -> int:
+def run_main(
+    prog: str,
+    func: Any,
+    args: argparse.Namespace,
+    *,
+    interrupted: str,
+    handled: tuple = (),
+    handled_code: int = 1,
+    error_code: int = 1,
+) -> int:
     """Run a command; every failure becomes one line ``<prog>: error: ...`` and an exit code.
 
     ``STP_HUB_DEBUG=1`` re-raises instead. An unexpected exception is a bug, and says so.
@@ -370,8 +397,10 @@ def run_main(prog: str, func: Any, args: argparse.Namespace, *, interrupted: str
         expected = isinstance(e, (CLIError, STPHubError, ValueError, TypeError, OSError, *handled))
         msg = describe_error(e)
         if not expected:
-            msg = (f"unexpected {type(e).__name__}: {msg} (this is a bug in stp_hub; please report it; "
-                   "STP_HUB_DEBUG=1 shows the traceback)")
+            msg = (
+                f"unexpected {type(e).__name__}: {msg} (this is a bug in stp_hub; please report it; "
+                "STP_HUB_DEBUG=1 shows the traceback)"
+            )
         print(f"{prog}: error: {msg}", file=sys.stderr)
         return handled_code if isinstance(e, handled) else error_code
     finally:  # main() called in-process (tests, notebooks) must not keep our handler

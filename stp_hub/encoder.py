@@ -54,9 +54,15 @@ enc = load_stp("path/to/this/folder")  # or "hf-hub:<owner>/<repo>" once uploade
 """
 
 
-class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", license="apache-2.0",
-                 pipeline_tag="image-feature-extraction", tags=["robotics", "vit", "stp"],
-                 model_card_template=_FALLBACK_CARD):
+class STPEncoder(
+    VisionTransformer,
+    ModelHubMixin,
+    library_name="stp-hub",
+    license="apache-2.0",
+    pipeline_tag="image-feature-extraction",
+    tags=["robotics", "vit", "stp"],
+    model_card_template=_FALLBACK_CARD,
+):
     """A plain ViT whose ``forward`` returns the [CLS] token after the final LayerNorm.
 
     State-dict keys are the published ones (``cls_token``, ``pos_embed``, ``patch_embed.proj``,
@@ -67,14 +73,26 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
     reads it, or any source :func:`stp_hub.load_stp` takes, strictly (:mod:`stp_hub.weights`).
     """
 
-    def __init__(self, arch: ArchConfig = ArchConfig(), data_config: Optional[DataConfig] = None,
-                 name: Optional[str] = None, *, random_init: bool = True) -> None:
+    def __init__(
+        self,
+        arch: ArchConfig = ArchConfig(),
+        data_config: Optional[DataConfig] = None,
+        name: Optional[str] = None,
+        *,
+        random_init: bool = True,
+    ) -> None:
         # random_init=False skips the weight initialisation: the loader builds on the meta
         # device and assigns the loaded tensors, so initialising them first is wasted time.
         super().__init__(
-            img_size=arch.img_size, patch_size=arch.patch_size, embed_dim=arch.embed_dim,
-            depth=arch.depth, num_heads=arch.num_heads, mlp_ratio=arch.mlp_ratio,
-            qkv_bias=arch.qkv_bias, num_classes=0, norm_layer=partial(nn.LayerNorm, eps=arch.norm_eps),
+            img_size=arch.img_size,
+            patch_size=arch.patch_size,
+            embed_dim=arch.embed_dim,
+            depth=arch.depth,
+            num_heads=arch.num_heads,
+            mlp_ratio=arch.mlp_ratio,
+            qkv_bias=arch.qkv_bias,
+            num_classes=0,
+            norm_layer=partial(nn.LayerNorm, eps=arch.norm_eps),
             weight_init="" if random_init else "skip",
         )
         self.blocks = FusedBlocks(*self.blocks)  # same modules and keys; fused CPU inference
@@ -160,8 +178,13 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         # The fixed table stays exact float32 whatever the weights' dtype (it is cast per forward),
         # so a bf16/fp16 model's state_dict() and save_pretrained() still hold the exact formula.
         new = self._buffers.get("pos_embed")
-        if (table is not None and new is not None and table.dtype == torch.float32
-                and new.dtype != torch.float32 and new.is_floating_point()):
+        if (
+            table is not None
+            and new is not None
+            and table.dtype == torch.float32
+            and new.dtype != torch.float32
+            and new.is_floating_point()
+        ):
             # a copy: the loaded table may be a view of the memory-mapped file, and keeping it
             # would keep the whole float32 file resident after a bf16/fp16 cast
             self._buffers["pos_embed"] = table.to(new.device, copy=True)
@@ -171,32 +194,42 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
     def check_input(self, x: Any) -> torch.Tensor:
         """Validate a normalised batch and cast it to the weights' dtype and device."""
         if not isinstance(x, torch.Tensor):
-            raise InvalidInputTypeError(f"expected a torch.Tensor of shape (N, 3, H, W), got {type(x).__name__}; "
-                            "use enc.extract(...) for PIL images or numpy arrays")
+            raise InvalidInputTypeError(
+                f"expected a torch.Tensor of shape (N, 3, H, W), got {type(x).__name__}; "
+                "use enc.extract(...) for PIL images or numpy arrays"
+            )
         if x.ndim != 4:
             hint = " (add a batch dimension with x.unsqueeze(0))" if x.ndim == 3 else ""
             raise InvalidInputError(f"expected a 4-D batch (N, 3, H, W), got shape {tuple(x.shape)}{hint}")
         if x.shape[1] != 3:
             hint = " (channels-last? use x.permute(0, 3, 1, 2))" if x.shape[-1] == 3 else ""
-            raise InvalidInputError(f"expected 3 input channels (RGB) in dim 1, got shape {tuple(x.shape)}{hint}; "
-                             "enc.extract(...) converts grayscale/RGBA")
+            raise InvalidInputError(
+                f"expected 3 input channels (RGB) in dim 1, got shape {tuple(x.shape)}{hint}; "
+                "enc.extract(...) converts grayscale/RGBA"
+            )
         if x.layout != torch.strided:
             raise InvalidInputError(f"expected a dense tensor, got layout {x.layout}: pass x.to_dense()")
         if x.dtype not in FLOAT_DTYPES:
-            raise InvalidInputError(f"expected a normalised float tensor, got dtype {x.dtype}; "
-                             "pass uint8 images to enc.extract(...), which normalises them")
+            raise InvalidInputError(
+                f"expected a normalised float tensor, got dtype {x.dtype}; "
+                "pass uint8 images to enc.extract(...), which normalises them"
+            )
         h, w = x.shape[-2:]
         p = self.patch_size
         if h % p or w % p or h == 0 or w == 0:
-            raise InvalidInputError(f"image size {h}x{w} is not a multiple of the patch size {p}: "
-                             f"resize to e.g. {max(p, round(h / p) * p)}x{max(p, round(w / p) * p)}, "
-                             "or use enc.extract(...), which resizes to the data config")
+            raise InvalidInputError(
+                f"image size {h}x{w} is not a multiple of the patch size {p}: "
+                f"resize to e.g. {max(p, round(h / p) * p)}x{max(p, round(w / p) * p)}, "
+                "or use enc.extract(...), which resizes to the data config"
+            )
         if x.shape[0] == 0:
             raise InvalidInputError("empty batch: expected at least one image")
         if not tracing() and not bool(torch.isfinite(x).all()):  # as extract refuses them: NaN in, NaN out
             n = int((~torch.isfinite(x)).sum())
-            raise InvalidInputError(f"the batch holds {n} NaN or infinite value(s); they give NaN features "
-                                    "(enc(x) expects a normalised, finite float batch)")
+            raise InvalidInputError(
+                f"the batch holds {n} NaN or infinite value(s); they give NaN features "
+                "(enc(x) expects a normalised, finite float batch)"
+            )
         return x.to(device=self.device, dtype=self.dtype)
 
     # ------------------------------------------------------------------ forward variants
@@ -220,7 +253,7 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
     def tokens_to_feature_map(self, tokens: torch.Tensor, image_hw: Tuple[int, int]) -> torch.Tensor:
         """``(N, 1 + L, D)`` tokens of ``image_hw``-sized images -> the patch map ``(N, D, gh, gw)``."""
         gh, gw = int(image_hw[0]) // self.patch_size, int(image_hw[1]) // self.patch_size
-        patches = tokens[:, self.num_prefix_tokens:]
+        patches = tokens[:, self.num_prefix_tokens :]
         return patches.transpose(1, 2).reshape(tokens.shape[0], self.embed_dim, gh, gw)
 
     def forward_intermediates(self, x: torch.Tensor, *args: Any, **kwargs: Any):
@@ -236,9 +269,16 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         return ex
 
     @torch.inference_mode()
-    def extract(self, images: Any, batch_size: int = 32, *, device: Union[str, torch.device, None] = None,
-                out_dtype: torch.dtype = torch.float32, progress: bool = False,
-                num_threads: Optional[int] = None) -> torch.Tensor:
+    def extract(
+        self,
+        images: Any,
+        batch_size: int = 32,
+        *,
+        device: Union[str, torch.device, None] = None,
+        out_dtype: torch.dtype = torch.float32,
+        progress: bool = False,
+        num_threads: Optional[int] = None,
+    ) -> torch.Tensor:
         """[CLS] features ``(N, D)`` (float32, CPU) from raw images of any supported kind.
 
         ``images``: a PIL image or list of them, a uint8 numpy array HWC/NHWC, or a torch
@@ -254,13 +294,23 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         if batch_size is None:  # None means "one batch" to FeatureExtractor, but extract documents an int
             raise InvalidInputTypeError("batch_size must be an integer >= 1, got None")
         if device is not None and not same_device(_as_device(device), self.device):
-            raise InvalidInputError(f"the encoder lives on {self.device}; move it with enc.to({str(device)!r}) "
-                                    "before extract(device=...)")
-        return self.feature_extractor()(images, output="cls", batch_size=batch_size, out_dtype=out_dtype,
-                                        out_device="cpu", num_threads=num_threads, progress=progress, grad=False)
+            raise InvalidInputError(
+                f"the encoder lives on {self.device}; move it with enc.to({str(device)!r}) before extract(device=...)"
+            )
+        return self.feature_extractor()(
+            images,
+            output="cls",
+            batch_size=batch_size,
+            out_dtype=out_dtype,
+            out_device="cpu",
+            num_threads=num_threads,
+            progress=progress,
+            grad=False,
+        )
 
-    def compile_for_inference(self, *, backend: str = "inductor", freezing: bool = True,
-                              dynamic: Optional[bool] = None) -> "STPEncoder":
+    def compile_for_inference(
+        self, *, backend: str = "inductor", freezing: bool = True, dynamic: Optional[bool] = None
+    ) -> "STPEncoder":
         """Run ``forward``/``extract`` through ``torch.compile`` (opt-in; eager is the default).
 
         With inductor and ``freezing`` (the default) the frozen weights become constants of the
@@ -301,8 +351,17 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
         write_encoder(self, save_directory)
 
     @classmethod
-    def _from_pretrained(cls, *, model_id: str, revision: Optional[str], cache_dir: Any, force_download: bool,
-                         local_files_only: bool, token: Union[str, bool, None], **load_kwargs: Any) -> "STPEncoder":
+    def _from_pretrained(
+        cls,
+        *,
+        model_id: str,
+        revision: Optional[str],
+        cache_dir: Any,
+        force_download: bool,
+        local_files_only: bool,
+        token: Union[str, bool, None],
+        **load_kwargs: Any,
+    ) -> "STPEncoder":
         """The mixin's hook: a local folder or a hub repo id (stp_hub's format, or the authors' repo).
 
         huggingface_hub's public ``from_pretrained`` first looks for ``config.json`` in the folder
@@ -316,17 +375,26 @@ class STPEncoder(VisionTransformer, ModelHubMixin, library_name="stp-hub", licen
 
         device, dtype = load_kwargs.pop("device", None), load_kwargs.pop("dtype", None)
         source = parse_source(model_id, bare_repo_ids=True)  # plain "owner/repo" ids, as the mixin takes
-        w = load_weights(source, revision=revision, cache_dir=cache_dir, token=token, force_download=force_download,
-                         local_files_only=True if local_files_only else None, dtype=resolve_dtype(dtype),
-                         **load_kwargs)
+        w = load_weights(
+            source,
+            revision=revision,
+            cache_dir=cache_dir,
+            token=token,
+            force_download=force_download,
+            local_files_only=True if local_files_only else None,
+            dtype=resolve_dtype(dtype),
+            **load_kwargs,
+        )
         enc = build_encoder(w.arch, w.state_dict, data_config=w.data_config, name=w.name, device=device, dtype=dtype)
         enc.source_info = w.source_info
         return enc
 
     def extra_repr(self) -> str:
         a = self.arch
-        return (f"name={self.model_name!r}, embed_dim={a.embed_dim}, depth={a.depth}, heads={a.num_heads}, "
-                f"patch={a.patch_size}, frozen={self._frozen}")
+        return (
+            f"name={self.model_name!r}, embed_dim={a.embed_dim}, depth={a.depth}, heads={a.num_heads}, "
+            f"patch={a.patch_size}, frozen={self._frozen}"
+        )
 
 
 def _as_device(spec: Union[str, torch.device]) -> torch.device:
@@ -336,9 +404,15 @@ def _as_device(spec: Union[str, torch.device]) -> torch.device:
         raise InvalidInputError(f"device {spec!r} is not a device; use e.g. 'cpu', 'cuda' or 'cuda:1'") from None
 
 
-def build_encoder(arch: ArchConfig, state_dict: Optional[Mapping[str, torch.Tensor]] = None, *,
-                  data_config: Optional[DataConfig] = None, name: Optional[str] = None,
-                  device: Union[str, torch.device, None] = None, dtype: DTypeLike = None) -> STPEncoder:
+def build_encoder(
+    arch: ArchConfig,
+    state_dict: Optional[Mapping[str, torch.Tensor]] = None,
+    *,
+    data_config: Optional[DataConfig] = None,
+    name: Optional[str] = None,
+    device: Union[str, torch.device, None] = None,
+    dtype: DTypeLike = None,
+) -> STPEncoder:
     """Build an encoder, optionally from an already-checked encoder state dict.
 
     With a state dict the module is built on the meta device and the tensors are assigned,
@@ -366,7 +440,8 @@ def __getattr__(name: str) -> Any:
 
         from .inference import fused
 
-        warnings.warn("stp_hub.encoder.FUSED_ROWS moved to stp_hub.inference.fused.FUSED_ROWS",
-                      DeprecationWarning, stacklevel=2)
+        warnings.warn(
+            "stp_hub.encoder.FUSED_ROWS moved to stp_hub.inference.fused.FUSED_ROWS", DeprecationWarning, stacklevel=2
+        )
         return fused.FUSED_ROWS
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -78,12 +78,24 @@ def _as_encoder(enc_or_source: Any, **load_kwargs: Any):
         from .loader import load_stp
 
         return load_stp(enc_or_source, device="cpu", dtype="fp32", **load_kwargs)
-    raise InvalidInputTypeError(f"export_onnx expects an STPEncoder or a model name/path, got {type(enc_or_source).__name__}")
+    raise InvalidInputTypeError(
+        f"export_onnx expects an STPEncoder or a model name/path, got {type(enc_or_source).__name__}"
+    )
 
 
-def export_onnx(enc_or_source: Any, path: PathLike, *, dynamic_batch: bool = False, opset: int = DEFAULT_OPSET,
-                batch_size: int = 1, image_size: Optional[Tuple[int, int]] = None, overwrite: bool = False,
-                check: bool = True, atol: float = 1e-4, **load_kwargs: Any) -> ONNXExport:
+def export_onnx(
+    enc_or_source: Any,
+    path: PathLike,
+    *,
+    dynamic_batch: bool = False,
+    opset: int = DEFAULT_OPSET,
+    batch_size: int = 1,
+    image_size: Optional[Tuple[int, int]] = None,
+    overwrite: bool = False,
+    check: bool = True,
+    atol: float = 1e-4,
+    **load_kwargs: Any,
+) -> ONNXExport:
     """Export the [CLS] feature of an encoder (or of ``load_stp(name_or_path)``) to ONNX.
 
     Args:
@@ -100,8 +112,9 @@ def export_onnx(enc_or_source: Any, path: PathLike, *, dynamic_batch: bool = Fal
     if target.suffix.lower() != ".onnx":
         raise InvalidInputError(f"the output file should end in .onnx, got {target.name!r}")
     if target.exists() and not overwrite:
-        raise OutputExistsError(f"{target} already exists; pass overwrite=True (--force on the command line) "
-                              "to replace it")
+        raise OutputExistsError(
+            f"{target} already exists; pass overwrite=True (--force on the command line) to replace it"
+        )
     batch_size = positive_int(batch_size, "batch_size")
     if opset < 18:
         raise InvalidInputError(f"opset {opset} is too old for the torch.export-based exporter: use 18 or newer")
@@ -113,22 +126,37 @@ def export_onnx(enc_or_source: Any, path: PathLike, *, dynamic_batch: bool = Fal
     module = _ClsFeature(enc).eval()
     # batch 2 for a dynamic graph: torch.export specialises a dimension of size 1
     example = torch.randn(2 if dynamic_batch else batch_size, 3, h, w, generator=torch.Generator().manual_seed(0))
-    kwargs: dict = dict(input_names=[INPUT_NAME], output_names=[OUTPUT_NAME], opset_version=opset,
-                        dynamo=True, external_data=False, verbose=False)
+    kwargs: dict = dict(
+        input_names=[INPUT_NAME],
+        output_names=[OUTPUT_NAME],
+        opset_version=opset,
+        dynamo=True,
+        external_data=False,
+        verbose=False,
+    )
     if dynamic_batch:
         kwargs["dynamic_shapes"] = ({0: torch.export.Dim("batch", min=1, max=65536)},)
     with atomic_path(target, suffix=".onnx") as tmp:  # checked before it replaces anything
         with torch.no_grad(), warnings.catch_warnings():
             warnings.simplefilter("ignore")  # the exporter's deprecation chatter, not the user's problem
             torch.onnx.export(module, (example,), str(tmp), **kwargs)
-        diff = check_onnx(tmp, enc, batch_sizes=(1, 3) if dynamic_batch else (batch_size,),
-                          image_size=(h, w), atol=atol) if check else None
+        diff = (
+            check_onnx(tmp, enc, batch_sizes=(1, 3) if dynamic_batch else (batch_size,), image_size=(h, w), atol=atol)
+            if check
+            else None
+        )
     shape = ("batch" if dynamic_batch else batch_size, 3, h, w)
     return ONNXExport(target, opset, dynamic_batch, shape, enc.embed_dim, diff)
 
 
-def check_onnx(path: PathLike, enc: Any, *, batch_sizes: Tuple[int, ...] = (1,),
-               image_size: Optional[Tuple[int, int]] = None, atol: float = 1e-4) -> Optional[float]:
+def check_onnx(
+    path: PathLike,
+    enc: Any,
+    *,
+    batch_sizes: Tuple[int, ...] = (1,),
+    image_size: Optional[Tuple[int, int]] = None,
+    atol: float = 1e-4,
+) -> Optional[float]:
     """Max ``|onnxruntime - torch|`` of the [CLS] feature over random inputs; None without onnxruntime.
 
     Raises :class:`ONNXExportError` when it exceeds ``atol``.
@@ -148,12 +176,15 @@ def check_onnx(path: PathLike, enc: Any, *, batch_sizes: Tuple[int, ...] = (1,),
         with torch.no_grad():
             want = enc.forward_features(x)[:, 0].numpy()
         if got.shape != want.shape:
-            raise ONNXExportError(f"{path}: the ONNX graph returned shape {got.shape} for batch {b}, "
-                                  f"torch returns {want.shape}")
+            raise ONNXExportError(
+                f"{path}: the ONNX graph returned shape {got.shape} for batch {b}, torch returns {want.shape}"
+            )
         worst = max(worst, float(abs(got - want).max()))
     if not worst <= atol:
-        raise ONNXExportError(f"{path}: onnxruntime's [CLS] features differ from torch's by up to {worst:.3g} "
-                              f"(allowed {atol:g}); the export is not faithful, so it was not kept")
+        raise ONNXExportError(
+            f"{path}: onnxruntime's [CLS] features differ from torch's by up to {worst:.3g} "
+            f"(allowed {atol:g}); the export is not faithful, so it was not kept"
+        )
     return worst
 
 

@@ -42,8 +42,14 @@ def layer_id(name: str, depth: int) -> int:
     return depth + 1  # norm, fc_norm, head
 
 
-def param_groups(enc: nn.Module, lr: float, layer_decay: float = 0.75, weight_decay: float = 0.05, *,
-                 no_weight_decay: Optional[Iterable[str]] = None) -> List[Dict[str, Any]]:
+def param_groups(
+    enc: nn.Module,
+    lr: float,
+    layer_decay: float = 0.75,
+    weight_decay: float = 0.05,
+    *,
+    no_weight_decay: Optional[Iterable[str]] = None,
+) -> List[Dict[str, Any]]:
     """AdamW/SGD parameter groups with layer-wise lr decay and no decay on norms, biases and tokens.
 
     Each group holds ``params``, ``names`` (parameter names; not torch's own ``param_names``,
@@ -59,13 +65,25 @@ def param_groups(enc: nn.Module, lr: float, layer_decay: float = 0.75, weight_de
         raise InvalidInputError(f"lr must be > 0, got {lr}")
     blocks = getattr(enc, "blocks", None)
     if blocks is None:
-        raise InvalidInputTypeError(f"param_groups expects a ViT with .blocks (an STPEncoder), got {type(enc).__name__}")
+        raise InvalidInputTypeError(
+            f"param_groups expects a ViT with .blocks (an STPEncoder), got {type(enc).__name__}"
+        )
     depth = len(blocks)
-    groups = _param_groups(enc, weight_decay, lr=lr, layer_decay=layer_decay, layer_of=lambda n: layer_id(n, depth),
-                           num_layers=depth + 1, no_weight_decay=no_weight_decay, decay_first=False)
+    groups = _param_groups(
+        enc,
+        weight_decay,
+        lr=lr,
+        layer_decay=layer_decay,
+        layer_of=lambda n: layer_id(n, depth),
+        num_layers=depth + 1,
+        no_weight_decay=no_weight_decay,
+        decay_first=False,
+    )
     if not groups:
-        raise InvalidInputError("the encoder has no trainable parameters (it is frozen, as load_stp returns it): "
-                         "call enc.unfreeze() before building fine-tuning parameter groups")
+        raise InvalidInputError(
+            "the encoder has no trainable parameters (it is frozen, as load_stp returns it): "
+            "call enc.unfreeze() before building fine-tuning parameter groups"
+        )
     return groups
 
 

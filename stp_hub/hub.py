@@ -30,9 +30,22 @@ logger = logging.getLogger(__name__)
 ENV_CACHE = "STP_HUB_CACHE"
 _SHA256 = re.compile(r"^[0-9a-f]{64}$")
 T = TypeVar("T")
-__all__ = ["ResolvedFile", "ConvertedCache", "ENV_CACHE", "ENV_VERIFY", "fetch_published", "fetch_repo_files",
-           "verify_download", "use_verified", "refetch", "local_identity", "content_sha256", "sha256_file",
-           "stp_cache_dir", "hub_blob_etag"]
+__all__ = [
+    "ResolvedFile",
+    "ConvertedCache",
+    "ENV_CACHE",
+    "ENV_VERIFY",
+    "fetch_published",
+    "fetch_repo_files",
+    "verify_download",
+    "use_verified",
+    "refetch",
+    "local_identity",
+    "content_sha256",
+    "sha256_file",
+    "stp_cache_dir",
+    "hub_blob_etag",
+]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -186,13 +199,22 @@ def _probe(repo_id: str, filename: str, revision: Optional[str], token: Union[st
         if status is not None and (status >= 500 or status in (408, 429)):
             raise WeightsUnavailableError(
                 f"the hub at {constants.ENDPOINT} answered HTTP {status} for {repo_id}/{filename} (a server-side "
-                "problem, not yours): retry later, or load a local copy, e.g. load_stp('/path/to/file')") from None
+                "problem, not yours): retry later, or load a local copy, e.g. load_stp('/path/to/file')"
+            ) from None
     except Exception as e:  # noqa: BLE001 -- connect/read timeouts, refused, DNS: all mean "not reachable"
         raise _Unreachable(" ".join(str(e).split())[:200] or type(e).__name__) from None
 
 
-def _hf_download(repo_id: str, filename: str, *, revision: Optional[str], cache_dir: Optional[PathLike],
-                 local_files_only: bool, token: Union[str, bool, None], force_download: bool = False) -> str:
+def _hf_download(
+    repo_id: str,
+    filename: str,
+    *,
+    revision: Optional[str],
+    cache_dir: Optional[PathLike],
+    local_files_only: bool,
+    token: Union[str, bool, None],
+    force_download: bool = False,
+) -> str:
     """``hf_hub_download`` with every network wait bounded (see :func:`_probe`).
 
     Unreachable: the cached copy if there is one, else ``LocalEntryNotFoundError`` (which the
@@ -211,18 +233,32 @@ def _hf_download(repo_id: str, filename: str, *, revision: Optional[str], cache_
             try:
                 _probe(repo_id, filename, revision, token)
             except _Unreachable as e:
-                logger.info("the hub at %s could not be reached (%s); looking in the local cache",
-                               constants.ENDPOINT, e)
+                logger.info(
+                    "the hub at %s could not be reached (%s); looking in the local cache", constants.ENDPOINT, e
+                )
                 _UNREACHABLE[constants.ENDPOINT] = time.monotonic()
                 local_files_only = True
-    return hf_hub_download(repo_id, filename, revision=revision, cache_dir=_hf_dir(cache_dir),
-                           local_files_only=local_files_only, token=token, etag_timeout=constants.HF_HUB_ETAG_TIMEOUT,
-                           force_download=force_download and not local_files_only)
+    return hf_hub_download(
+        repo_id,
+        filename,
+        revision=revision,
+        cache_dir=_hf_dir(cache_dir),
+        local_files_only=local_files_only,
+        token=token,
+        etag_timeout=constants.HF_HUB_ETAG_TIMEOUT,
+        force_download=force_download and not local_files_only,
+    )
 
 
-def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
-                    local_files_only: Optional[bool] = None, token: Union[str, bool, None] = None,
-                    what: str = "the pretrained weights", force_download: bool = False) -> ResolvedFile:
+def fetch_published(
+    source: HubSource,
+    *,
+    cache_dir: Optional[PathLike] = None,
+    local_files_only: Optional[bool] = None,
+    token: Union[str, bool, None] = None,
+    what: str = "the pretrained weights",
+    force_download: bool = False,
+) -> ResolvedFile:
     """Download (or find cached) the first available file of ``source.filenames``.
 
     The encoder-only file is tried first and the full file is the fallback, online and
@@ -241,8 +277,15 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
     tried: List[Tuple[str, str]] = []
     for filename in source.filenames:
         try:
-            path = _hf_download(source.repo_id, filename, revision=source.revision, cache_dir=cache_dir,
-                                local_files_only=cache_only, token=token, force_download=force_download)
+            path = _hf_download(
+                source.repo_id,
+                filename,
+                revision=source.revision,
+                cache_dir=cache_dir,
+                local_files_only=cache_only,
+                token=token,
+                force_download=force_download,
+            )
         except LocalEntryNotFoundError:
             if offline or cache_only:
                 tried.append((filename, "not in the local cache"))
@@ -267,8 +310,9 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
                 "a local file with load_stp('/path/to/stp_vitb_encoder.pth')."
             ) from None
         except HfHubHTTPError as e:
-            raise WeightsUnavailableError(f"downloading {filename} from {source.repo_id} failed: "
-                                          f"{str(e).splitlines()[0]}") from None
+            raise WeightsUnavailableError(
+                f"downloading {filename} from {source.repo_id} failed: {str(e).splitlines()[0]}"
+            ) from None
         local = Path(path)
         etag = hub_blob_etag(local)
         identity = f"etag:{etag}" if etag else f"sha256:{content_sha256(local)}"
@@ -276,12 +320,15 @@ def fetch_published(source: HubSource, *, cache_dir: Optional[PathLike] = None,
     raise WeightsUnavailableError(unavailable_paragraph(source, tried, offline, cache_dir, what))
 
 
-def unavailable_paragraph(source: HubSource, tried: Sequence[Tuple[str, str]], offline: bool,
-                          cache_dir: Optional[PathLike], what: str) -> str:
+def unavailable_paragraph(
+    source: HubSource, tried: Sequence[Tuple[str, str]], offline: bool, cache_dir: Optional[PathLike], what: str
+) -> str:
     looked = "; ".join(f"{name} ({why})" for name, why in tried)
     if offline:
-        mode = ("downloading is switched off (HF_HUB_OFFLINE=1 or local_files_only=True) and "
-                "they are not in the local cache")
+        mode = (
+            "downloading is switched off (HF_HUB_OFFLINE=1 or local_files_only=True) and "
+            "they are not in the local cache"
+        )
         fix_online = "run once with network access (unset HF_HUB_OFFLINE) so the files are cached"
     elif tried and all(why == "not in the repository" for _, why in tried):
         mode = "the repository exists but holds none of the expected files"
@@ -298,10 +345,17 @@ def unavailable_paragraph(source: HubSource, tried: Sequence[Tuple[str, str]], o
     )
 
 
-def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Optional[str] = None,
-                     cache_dir: Optional[PathLike] = None, local_files_only: Optional[bool] = None,
-                     token: Union[str, bool, None] = None, optional: Sequence[str] = (),
-                     force_download: bool = False) -> Dict[str, Path]:
+def fetch_repo_files(
+    repo_id: str,
+    filenames: Sequence[str],
+    *,
+    revision: Optional[str] = None,
+    cache_dir: Optional[PathLike] = None,
+    local_files_only: Optional[bool] = None,
+    token: Union[str, bool, None] = None,
+    optional: Sequence[str] = (),
+    force_download: bool = False,
+) -> Dict[str, Path]:
     """Download a set of files of one repo (``hf-hub:owner/repo`` sources); all or nothing."""
     from huggingface_hub.errors import EntryNotFoundError, LocalEntryNotFoundError
 
@@ -309,16 +363,25 @@ def fetch_repo_files(repo_id: str, filenames: Sequence[str], *, revision: Option
     source = HubSource(repo_id, tuple(filenames), revision or "main")
     for name in list(filenames) + list(optional):
         try:
-            out[name] = Path(_hf_download(repo_id, name, revision=source.revision, cache_dir=cache_dir,
-                                          local_files_only=bool(local_files_only), token=token,
-                                          force_download=force_download))
+            out[name] = Path(
+                _hf_download(
+                    repo_id,
+                    name,
+                    revision=source.revision,
+                    cache_dir=cache_dir,
+                    local_files_only=bool(local_files_only),
+                    token=token,
+                    force_download=force_download,
+                )
+            )
         except LocalEntryNotFoundError:
             if name in optional:
                 continue
             offline = hf_offline(local_files_only)
             why = "not in the local cache" if offline else "not cached, and the hub could not be reached"
-            raise WeightsUnavailableError(unavailable_paragraph(source, [(name, why)], offline, cache_dir,
-                                                                f"hf-hub:{repo_id}")) from None
+            raise WeightsUnavailableError(
+                unavailable_paragraph(source, [(name, why)], offline, cache_dir, f"hf-hub:{repo_id}")
+            ) from None
         except EntryNotFoundError:
             if name in optional:
                 continue
@@ -347,12 +410,18 @@ def verify_download(rf: ResolvedFile) -> bool:
     if actual != etag:
         raise DownloadVerificationError(
             f"the downloaded {rf.describe()} is corrupt: its sha256 is {actual[:16]}..., but the hub announced "
-            f"{etag[:16]}...")
+            f"{etag[:16]}..."
+        )
     return True
 
 
-def refetch(rf: ResolvedFile, *, cache_dir: Optional[PathLike] = None, token: Union[str, bool, None] = None,
-            local_files_only: Optional[bool] = None) -> ResolvedFile:
+def refetch(
+    rf: ResolvedFile,
+    *,
+    cache_dir: Optional[PathLike] = None,
+    token: Union[str, bool, None] = None,
+    local_files_only: Optional[bool] = None,
+) -> ResolvedFile:
     """Download ``rf`` again with ``force_download=True`` (huggingface_hub replaces its cached copy)."""
     from huggingface_hub.errors import HfHubHTTPError, LocalEntryNotFoundError
 
@@ -360,20 +429,38 @@ def refetch(rf: ResolvedFile, *, cache_dir: Optional[PathLike] = None, token: Un
         raise DownloadVerificationError(
             f"The cached copy of {rf.describe()} is bad, and downloading is switched off (HF_HUB_OFFLINE=1 or "
             "local_files_only=True), so it cannot be fetched again. Run once with network access: stp_hub "
-            "then downloads it afresh (force_download=True).")
+            "then downloads it afresh (force_download=True)."
+        )
     assert rf.repo_id is not None and rf.filename is not None  # from_hub, checked by the caller
     try:
-        path = Path(_hf_download(rf.repo_id, rf.filename, revision=rf.revision, cache_dir=cache_dir,
-                                 local_files_only=False, token=token, force_download=True))
+        path = Path(
+            _hf_download(
+                rf.repo_id,
+                rf.filename,
+                revision=rf.revision,
+                cache_dir=cache_dir,
+                local_files_only=False,
+                token=token,
+                force_download=True,
+            )
+        )
     except (LocalEntryNotFoundError, HfHubHTTPError) as e:
-        raise WeightsUnavailableError(f"{rf.describe()} is bad in the cache and downloading it again failed: "
-                                      f"{str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
+        raise WeightsUnavailableError(
+            f"{rf.describe()} is bad in the cache and downloading it again failed: "
+            f"{str(e).splitlines()[0] if str(e) else type(e).__name__}"
+        ) from None
     etag = hub_blob_etag(path)
     return replace(rf, path=path, identity=f"etag:{etag}" if etag else f"sha256:{sha256_file(path)}")
 
 
-def use_verified(rf: ResolvedFile, use: Callable[[ResolvedFile], T], *, cache_dir: Optional[PathLike] = None,
-                 token: Union[str, bool, None] = None, local_files_only: Optional[bool] = None) -> T:
+def use_verified(
+    rf: ResolvedFile,
+    use: Callable[[ResolvedFile], T],
+    *,
+    cache_dir: Optional[PathLike] = None,
+    token: Union[str, bool, None] = None,
+    local_files_only: Optional[bool] = None,
+) -> T:
     """``use(rf)`` on a verified file; a hub file that fails verification or ``use`` is fetched once more.
 
     ``use`` raises :class:`CheckpointError` for content it cannot read; that counts as a bad
@@ -401,9 +488,11 @@ def use_verified(rf: ResolvedFile, use: Callable[[ResolvedFile], T], *, cache_di
         verify_download(fresh)
         return use(fresh)
     except CheckpointError as second:
-        raise type(second)(f"{second}. stp_hub downloaded it again (force_download=True) and it is still "
-                           "corrupt: the hub or a proxy serves bad bytes. Retry later, or load a local copy you "
-                           "trust, e.g. load_stp('/path/to/stp_vitb_encoder.pth').") from None
+        raise type(second)(
+            f"{second}. stp_hub downloaded it again (force_download=True) and it is still "
+            "corrupt: the hub or a proxy serves bad bytes. Retry later, or load a local copy you "
+            "trust, e.g. load_stp('/path/to/stp_vitb_encoder.pth')."
+        ) from None
 
 
 def evict_hub_file(rf: ResolvedFile) -> None:
@@ -414,8 +503,12 @@ def evict_hub_file(rf: ResolvedFile) -> None:
     """
     import warnings
 
-    warnings.warn("stp_hub.hub.evict_hub_file is deprecated: use stp_hub.hub.refetch(rf) (huggingface_hub's "
-                  "force_download=True) or stp_hub.hub.use_verified", DeprecationWarning, stacklevel=2)
+    warnings.warn(
+        "stp_hub.hub.evict_hub_file is deprecated: use stp_hub.hub.refetch(rf) (huggingface_hub's "
+        "force_download=True) or stp_hub.hub.use_verified",
+        DeprecationWarning,
+        stacklevel=2,
+    )
     refetch(rf)
 
 

@@ -67,50 +67,77 @@ def full_layout(arch: ArchConfig, dec: DecoderConfig = DecoderConfig()) -> Dict[
     d, e = arch.embed_dim, dec.embed_dim
     gh, gw = arch.grid_size
     hidden = int(e * dec.mlp_ratio)
-    pix = arch.patch_size ** 2 * 3
+    pix = arch.patch_size**2 * 3
     out = encoder_layout(arch)
-    out.update({
-        "decoder_embed_1.weight": (e, d), "decoder_embed_1.bias": (e,),
-        "decoder_embed_2.weight": (e, d), "decoder_embed_2.bias": (e,),
-        "mask_token": (1, 1, e),
-        "decoder_pos_embed": (1, 1 + gh * gw, e),
-    })
+    out.update(
+        {
+            "decoder_embed_1.weight": (e, d),
+            "decoder_embed_1.bias": (e,),
+            "decoder_embed_2.weight": (e, d),
+            "decoder_embed_2.bias": (e,),
+            "mask_token": (1, 1, e),
+            "decoder_pos_embed": (1, 1 + gh * gw, e),
+        }
+    )
     for i in range(dec.depth):
         out.update(_block_layout(f"decoder_blocks_1.{i}.", e, hidden, True))
     for i in range(dec.depth):
         pre = f"decoder_blocks_2.{i}."
-        out.update({
-            pre + "norm1.weight": (e,), pre + "norm1.bias": (e,),
-            pre + "self_attn.qkv.weight": (3 * e, e), pre + "self_attn.qkv.bias": (3 * e,),
-            pre + "self_attn.proj.weight": (e, e), pre + "self_attn.proj.bias": (e,),
-            pre + "cross_attn.q.weight": (e, e), pre + "cross_attn.q.bias": (e,),
-            pre + "cross_attn.kv.weight": (2 * e, e), pre + "cross_attn.kv.bias": (2 * e,),
-            pre + "cross_attn.proj.weight": (e, e), pre + "cross_attn.proj.bias": (e,),
-            pre + "query_norm.weight": (e,), pre + "query_norm.bias": (e,),
-            pre + "context_norm.weight": (e,), pre + "context_norm.bias": (e,),
-            pre + "norm2.weight": (e,), pre + "norm2.bias": (e,),
-            pre + "mlp.fc1.weight": (hidden, e), pre + "mlp.fc1.bias": (hidden,),
-            pre + "mlp.fc2.weight": (e, hidden), pre + "mlp.fc2.bias": (e,),
-        })
-    out.update({
-        "decoder_norm.weight": (e,), "decoder_norm.bias": (e,),
-        "decoder_pred_1.weight": (pix, e), "decoder_pred_1.bias": (pix,),
-        "decoder_pred_2.weight": (pix, e), "decoder_pred_2.bias": (pix,),
-    })
+        out.update(
+            {
+                pre + "norm1.weight": (e,),
+                pre + "norm1.bias": (e,),
+                pre + "self_attn.qkv.weight": (3 * e, e),
+                pre + "self_attn.qkv.bias": (3 * e,),
+                pre + "self_attn.proj.weight": (e, e),
+                pre + "self_attn.proj.bias": (e,),
+                pre + "cross_attn.q.weight": (e, e),
+                pre + "cross_attn.q.bias": (e,),
+                pre + "cross_attn.kv.weight": (2 * e, e),
+                pre + "cross_attn.kv.bias": (2 * e,),
+                pre + "cross_attn.proj.weight": (e, e),
+                pre + "cross_attn.proj.bias": (e,),
+                pre + "query_norm.weight": (e,),
+                pre + "query_norm.bias": (e,),
+                pre + "context_norm.weight": (e,),
+                pre + "context_norm.bias": (e,),
+                pre + "norm2.weight": (e,),
+                pre + "norm2.bias": (e,),
+                pre + "mlp.fc1.weight": (hidden, e),
+                pre + "mlp.fc1.bias": (hidden,),
+                pre + "mlp.fc2.weight": (e, hidden),
+                pre + "mlp.fc2.bias": (e,),
+            }
+        )
+    out.update(
+        {
+            "decoder_norm.weight": (e,),
+            "decoder_norm.bias": (e,),
+            "decoder_pred_1.weight": (pix, e),
+            "decoder_pred_1.bias": (pix,),
+            "decoder_pred_2.weight": (pix, e),
+            "decoder_pred_2.bias": (pix,),
+        }
+    )
     return out
 
 
 def _block_layout(pre: str, d: int, hidden: int, qkv_bias: bool) -> Dict[str, Shape]:
-    out: Dict[str, Shape] = {pre + "norm1.weight": (d,), pre + "norm1.bias": (d,),
-                             pre + "attn.qkv.weight": (3 * d, d)}
+    out: Dict[str, Shape] = {pre + "norm1.weight": (d,), pre + "norm1.bias": (d,), pre + "attn.qkv.weight": (3 * d, d)}
     if qkv_bias:
         out[pre + "attn.qkv.bias"] = (3 * d,)
-    out.update({
-        pre + "attn.proj.weight": (d, d), pre + "attn.proj.bias": (d,),
-        pre + "norm2.weight": (d,), pre + "norm2.bias": (d,),
-        pre + "mlp.fc1.weight": (hidden, d), pre + "mlp.fc1.bias": (hidden,),
-        pre + "mlp.fc2.weight": (d, hidden), pre + "mlp.fc2.bias": (d,),
-    })
+    out.update(
+        {
+            pre + "attn.proj.weight": (d, d),
+            pre + "attn.proj.bias": (d,),
+            pre + "norm2.weight": (d,),
+            pre + "norm2.bias": (d,),
+            pre + "mlp.fc1.weight": (hidden, d),
+            pre + "mlp.fc1.bias": (hidden,),
+            pre + "mlp.fc2.weight": (d, hidden),
+            pre + "mlp.fc2.bias": (d,),
+        }
+    )
     return out
 
 
@@ -130,7 +157,7 @@ def strip_wrapper_prefixes(sd: Mapping[str, torch.Tensor]) -> Dict[str, torch.Te
         changed = False
         for pre in WRAPPER_PREFIXES:
             if all(k.startswith(pre) for k in out):
-                out = {k[len(pre):]: v for k, v in out.items()}
+                out = {k[len(pre) :]: v for k, v in out.items()}
                 changed = True
     return out
 
@@ -148,19 +175,24 @@ def split_encoder(sd: Mapping[str, torch.Tensor]) -> Tuple[Dict[str, torch.Tenso
     return enc, dec, other
 
 
-def layout_problems(sd: Mapping[str, torch.Tensor], expected: Mapping[str, Shape],
-                    ignore: Iterable[str] = ()) -> Tuple[List[str], List[str], List[Tuple[str, Shape, Shape]]]:
+def layout_problems(
+    sd: Mapping[str, torch.Tensor], expected: Mapping[str, Shape], ignore: Iterable[str] = ()
+) -> Tuple[List[str], List[str], List[Tuple[str, Shape, Shape]]]:
     """``(missing, unexpected, mis-shaped)`` keys of ``sd`` against ``expected``, in layout order."""
     ignored = set(ignore)
     missing = [k for k in expected if k not in sd]
     unexpected = [k for k in sd if k not in expected and k not in ignored]
-    bad = [(k, tuple(expected[k]), tuple(sd[k].shape)) for k in expected
-           if k in sd and tuple(sd[k].shape) != tuple(expected[k])]
+    bad = [
+        (k, tuple(expected[k]), tuple(sd[k].shape))
+        for k in expected
+        if k in sd and tuple(sd[k].shape) != tuple(expected[k])
+    ]
     return missing, unexpected, bad
 
 
-def describe_problems(missing: Sequence[str], unexpected: Sequence[str],
-                      bad: Sequence[Tuple[str, Shape, Shape]], limit: int = 5) -> str:
+def describe_problems(
+    missing: Sequence[str], unexpected: Sequence[str], bad: Sequence[Tuple[str, Shape, Shape]], limit: int = 5
+) -> str:
     """A short human summary naming the first few offenders of each kind."""
 
     def head(items: Sequence[str]) -> str:
@@ -178,8 +210,9 @@ def describe_problems(missing: Sequence[str], unexpected: Sequence[str],
     return "; ".join(parts)
 
 
-def infer_arch(sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None,
-               norm_eps: float = 1e-6, *, guess_heads: bool = True) -> ArchConfig:
+def infer_arch(
+    sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None, norm_eps: float = 1e-6, *, guess_heads: bool = True
+) -> ArchConfig:
     """Recover an :class:`ArchConfig` from tensor shapes.
 
     Widths, depth, patch size, MLP ratio and grid follow from shapes; the head count does not,
@@ -193,21 +226,33 @@ def infer_arch(sd: Mapping[str, torch.Tensor], num_heads: Optional[int] = None,
     except (KeyError, ValueError) as e:
         raise KeyError(f"cannot infer the architecture: {e} is missing or mis-shaped") from None
     depth = 1 + max((int(k.split(".")[1]) for k in sd if k.startswith("blocks.")), default=-1)
-    side = int(round(n_pos ** 0.5))
+    side = int(round(n_pos**0.5))
     hidden = sd["blocks.0.mlp.fc1.weight"].shape[0] if "blocks.0.mlp.fc1.weight" in sd else 4 * d
     if num_heads is None:
         from .registry import _VARIANTS  # no I/O: the registry is data
 
-        same = [v.arch.num_heads for v in _VARIANTS.values()
-                if (v.arch.embed_dim, v.arch.depth, v.arch.patch_size) == (d, depth, p)]
+        same = [
+            v.arch.num_heads
+            for v in _VARIANTS.values()
+            if (v.arch.embed_dim, v.arch.depth, v.arch.patch_size) == (d, depth, p)
+        ]
         if not same and not guess_heads:
-            raise InvalidInputError(f"the head count of a {d}-wide, {depth}-deep ViT is not recorded in the file and no "
-                             f"registered variant has this shape: pass arch=ArchConfig(embed_dim={d}, depth={depth}, "
-                             f"patch_size={p}, num_heads=N)")
+            raise InvalidInputError(
+                f"the head count of a {d}-wide, {depth}-deep ViT is not recorded in the file and no "
+                f"registered variant has this shape: pass arch=ArchConfig(embed_dim={d}, depth={depth}, "
+                f"patch_size={p}, num_heads=N)"
+            )
         num_heads = same[0] if same else max(1, d // 64)
-    return ArchConfig(patch_size=int(p), embed_dim=int(d), depth=int(depth), num_heads=int(num_heads),
-                      mlp_ratio=hidden / d, qkv_bias="blocks.0.attn.qkv.bias" in sd,
-                      norm_eps=norm_eps, img_size=int(side * p))
+    return ArchConfig(
+        patch_size=int(p),
+        embed_dim=int(d),
+        depth=int(depth),
+        num_heads=int(num_heads),
+        mlp_ratio=hidden / d,
+        qkv_bias="blocks.0.attn.qkv.bias" in sd,
+        norm_eps=norm_eps,
+        img_size=int(side * p),
+    )
 
 
 def count_parameters(shapes: Mapping[str, Shape]) -> int:

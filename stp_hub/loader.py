@@ -29,13 +29,22 @@ logger = logging.getLogger(__name__)
 PathLike = Union[str, "os.PathLike[str]"]
 
 
-def load_stp(name_or_path: Union[PathLike, Source] = "vit-b16", *, pretrained: bool = True,
-             device: Union[str, torch.device, None] = None, dtype: DTypeLike = None,
-             revision: Optional[str] = None, cache_dir: Optional[PathLike] = None,
-             local_files_only: Optional[bool] = None, repo_id: Optional[str] = None,
-             arch: Optional[ArchConfig] = None, stp_cache_dir: Optional[PathLike] = None,
-             token: Union[str, bool, None] = None, compile: bool = False,
-             force_download: bool = False) -> STPEncoder:
+def load_stp(
+    name_or_path: Union[PathLike, Source] = "vit-b16",
+    *,
+    pretrained: bool = True,
+    device: Union[str, torch.device, None] = None,
+    dtype: DTypeLike = None,
+    revision: Optional[str] = None,
+    cache_dir: Optional[PathLike] = None,
+    local_files_only: Optional[bool] = None,
+    repo_id: Optional[str] = None,
+    arch: Optional[ArchConfig] = None,
+    stp_cache_dir: Optional[PathLike] = None,
+    token: Union[str, bool, None] = None,
+    compile: bool = False,
+    force_download: bool = False,
+) -> STPEncoder:
     """A frozen, eval-mode STP encoder whose ``forward`` returns [CLS] features.
 
     Args:
@@ -55,19 +64,38 @@ def load_stp(name_or_path: Union[PathLike, Source] = "vit-b16", *, pretrained: b
             :meth:`STPEncoder.compile_for_inference`; falls back to eager with a warning).
     """
     if compile:
-        return load_stp(name_or_path, pretrained=pretrained, device=device, dtype=dtype, revision=revision,
-                        cache_dir=cache_dir, local_files_only=local_files_only, repo_id=repo_id, arch=arch,
-                        stp_cache_dir=stp_cache_dir, token=token,
-                        force_download=force_download).compile_for_inference()
+        return load_stp(
+            name_or_path,
+            pretrained=pretrained,
+            device=device,
+            dtype=dtype,
+            revision=revision,
+            cache_dir=cache_dir,
+            local_files_only=local_files_only,
+            repo_id=repo_id,
+            arch=arch,
+            stp_cache_dir=stp_cache_dir,
+            token=token,
+            force_download=force_download,
+        ).compile_for_inference()
     check_device(device)  # before any download: no machine has to fetch weights to learn it lacks CUDA
     resolve_dtype(dtype)
     if not pretrained:
         variant = untrained_variant(name_or_path)
         return build_encoder(variant.arch, data_config=variant.data, name=variant.name, device=device, dtype=dtype)
     # safetensors are cast while read: a bf16 load never holds the fp32 file
-    w = load_weights(name_or_path, arch=arch, dtype=resolve_dtype(dtype), revision=revision, repo_id=repo_id,
-                     cache_dir=cache_dir, local_files_only=local_files_only, token=token,
-                     stp_cache_dir=stp_cache_dir, force_download=force_download)
+    w = load_weights(
+        name_or_path,
+        arch=arch,
+        dtype=resolve_dtype(dtype),
+        revision=revision,
+        repo_id=repo_id,
+        cache_dir=cache_dir,
+        local_files_only=local_files_only,
+        token=token,
+        stp_cache_dir=stp_cache_dir,
+        force_download=force_download,
+    )
     enc = build_encoder(w.arch, w.state_dict, data_config=w.data_config, name=w.name, device=device, dtype=dtype)
     enc.source_info = w.source_info
     return enc
@@ -85,16 +113,25 @@ def save_pretrained(enc: STPEncoder, save_directory: PathLike, *, card: Union[bo
     return write_encoder(enc, save_directory, card=card)
 
 
-def convert(src: Union[PathLike, Source], dst_dir: PathLike, *, arch: Optional[ArchConfig] = None,
-            overwrite: bool = False, **load_kwargs: Any) -> Path:
+def convert(
+    src: Union[PathLike, Source],
+    dst_dir: PathLike,
+    *,
+    arch: Optional[ArchConfig] = None,
+    overwrite: bool = False,
+    **load_kwargs: Any,
+) -> Path:
     """Turn any published file (or registry name) into stp_hub's format in ``dst_dir``."""
     dst = Path(dst_dir)
     if dst.exists() and not dst.is_dir():
-        raise OutputExistsError(f"{dst} exists and is not a folder; convert writes a folder (config.json + "
-                                "model.safetensors): choose another path")
+        raise OutputExistsError(
+            f"{dst} exists and is not a folder; convert writes a folder (config.json + "
+            "model.safetensors): choose another path"
+        )
     if dst.exists() and any(dst.iterdir()) and not overwrite:
-        raise OutputExistsError(f"{dst} exists and is not empty; choose another folder or pass overwrite=True "
-                              "(--force on the command line)")
+        raise OutputExistsError(
+            f"{dst} exists and is not empty; choose another folder or pass overwrite=True (--force on the command line)"
+        )
     enc = load_stp(src, arch=arch, **load_kwargs)
     return save_pretrained(enc, dst)
 
@@ -111,8 +148,9 @@ def variant_summary(variant: ModelVariant) -> Dict[str, Any]:
         "encoder_parameters": count_parameters(encoder_layout(variant.arch)),
         "encoder_tensors": len(encoder_layout(variant.arch)),
         "pretraining_parameters": count_parameters(full_layout(variant.arch, variant.decoder)),
-        "published_weights": None if src is None else {
-            "repo_id": src.repo_id, "revision": src.revision, "files": list(src.filenames)},
+        "published_weights": None
+        if src is None
+        else {"repo_id": src.repo_id, "revision": src.revision, "files": list(src.filenames)},
         "data_config": variant.data.to_dict(),
         "timm_name": variant.timm_name,
     }

@@ -30,10 +30,18 @@ def no_decay_names(model: nn.Module, names: Optional[Iterable[str]] = None) -> S
     return {n for n, p in model.named_parameters() if p.ndim <= 1 or n in skip}
 
 
-def param_groups(model: nn.Module, weight_decay: float, *, lr: Optional[float] = None,
-                 layer_decay: Optional[float] = None, layer_of: Optional[Callable[[str], int]] = None,
-                 num_layers: int = 0, no_weight_decay: Optional[Iterable[str]] = None,
-                 torch_names: bool = False, decay_first: bool = True) -> List[Dict[str, Any]]:
+def param_groups(
+    model: nn.Module,
+    weight_decay: float,
+    *,
+    lr: Optional[float] = None,
+    layer_decay: Optional[float] = None,
+    layer_of: Optional[Callable[[str], int]] = None,
+    num_layers: int = 0,
+    no_weight_decay: Optional[Iterable[str]] = None,
+    torch_names: bool = False,
+    decay_first: bool = True,
+) -> List[Dict[str, Any]]:
     """Groups of the trainable parameters of ``model`` by (layer id, decayed or not).
 
     Every group has ``params``, ``weight_decay`` (``weight_decay`` or 0.0) and ``group_name``.
@@ -55,8 +63,11 @@ def param_groups(model: nn.Module, weight_decay: float, *, lr: Optional[float] =
         group = groups.get((lid, decay))
         if group is None:
             kind = "decay" if decay else "no_decay"
-            group = groups[(lid, decay)] = {"params": [], "weight_decay": float(weight_decay) if decay else 0.0,
-                                            "group_name": f"layer_{lid}_{kind}" if layered else kind}
+            group = groups[(lid, decay)] = {
+                "params": [],
+                "weight_decay": float(weight_decay) if decay else 0.0,
+                "group_name": f"layer_{lid}_{kind}" if layered else kind,
+            }
             if not torch_names:
                 group["names"] = []
             if layered:

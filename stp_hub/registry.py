@@ -89,7 +89,9 @@ class ArchConfig:
 
     def __post_init__(self) -> None:
         if self.embed_dim % 4:
-            raise InvalidInputError(f"embed_dim must be a multiple of 4 for the 2-D sin-cos table, got {self.embed_dim}")
+            raise InvalidInputError(
+                f"embed_dim must be a multiple of 4 for the 2-D sin-cos table, got {self.embed_dim}"
+            )
         if self.embed_dim % self.num_heads:
             raise InvalidInputError(f"embed_dim {self.embed_dim} is not divisible by num_heads {self.num_heads}")
         if self.img_size % self.patch_size:
@@ -149,30 +151,38 @@ _VARIANTS: Dict[str, ModelVariant] = {}
 def register_variant(variant: ModelVariant, *, overwrite: bool = False) -> ModelVariant:
     """Add a variant to the registry (for your own architectures or weight repos)."""
     if variant.name in _VARIANTS and not overwrite:
-        raise InvalidInputError(f"a variant named {variant.name!r} is already registered; pass overwrite=True to replace it")
+        raise InvalidInputError(
+            f"a variant named {variant.name!r} is already registered; pass overwrite=True to replace it"
+        )
     _VARIANTS[variant.name] = variant
     return variant
 
 
-register_variant(ModelVariant(
-    name="vit-b16",
-    arch=ArchConfig(embed_dim=768, depth=12, num_heads=12),
-    source=HubSource(PUBLISHED_REPO_ID, (ENCODER_FILE, FULL_FILE)),
-    timm_name="stp_vit_base_patch16",
-    description="STP ViT-B/16 pre-trained on EgoClip (Ego4D) frame pairs; the authors' published weights.",
-))
-register_variant(ModelVariant(
-    name="vit-s16",
-    arch=ArchConfig(embed_dim=384, depth=12, num_heads=6),
-    timm_name="stp_vit_small_patch16",
-    description="ViT-S/16 with STP's fixed sin-cos table; architecture only, no published weights.",
-))
-register_variant(ModelVariant(
-    name="vit-l16",
-    arch=ArchConfig(embed_dim=1024, depth=24, num_heads=16),
-    timm_name="stp_vit_large_patch16",
-    description="ViT-L/16 with STP's fixed sin-cos table; architecture only, no published weights.",
-))
+register_variant(
+    ModelVariant(
+        name="vit-b16",
+        arch=ArchConfig(embed_dim=768, depth=12, num_heads=12),
+        source=HubSource(PUBLISHED_REPO_ID, (ENCODER_FILE, FULL_FILE)),
+        timm_name="stp_vit_base_patch16",
+        description="STP ViT-B/16 pre-trained on EgoClip (Ego4D) frame pairs; the authors' published weights.",
+    )
+)
+register_variant(
+    ModelVariant(
+        name="vit-s16",
+        arch=ArchConfig(embed_dim=384, depth=12, num_heads=6),
+        timm_name="stp_vit_small_patch16",
+        description="ViT-S/16 with STP's fixed sin-cos table; architecture only, no published weights.",
+    )
+)
+register_variant(
+    ModelVariant(
+        name="vit-l16",
+        arch=ArchConfig(embed_dim=1024, depth=24, num_heads=16),
+        timm_name="stp_vit_large_patch16",
+        description="ViT-L/16 with STP's fixed sin-cos table; architecture only, no published weights.",
+    )
+)
 
 
 def list_models(pretrained: bool = False) -> List[str]:
@@ -227,8 +237,9 @@ def variant_for_arch(arch: ArchConfig) -> Optional[ModelVariant]:
     return None
 
 
-def resolve_source(variant: ModelVariant, *, repo_id: Optional[str] = None,
-                   revision: Optional[str] = None) -> HubSource:
+def resolve_source(
+    variant: ModelVariant, *, repo_id: Optional[str] = None, revision: Optional[str] = None
+) -> HubSource:
     """The variant's hub source after overrides: argument, then environment, then registry."""
     if variant.source is None:
         raise NoPretrainedWeightsError(

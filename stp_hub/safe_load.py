@@ -80,8 +80,14 @@ def refused_globals(path: PathLike, allowed: Sequence[type] = ()) -> List[str]:
     return [g for g in dict.fromkeys(pickle_globals(path)) if g not in ok]
 
 
-def safe_torch_load(path: PathLike, *, allowed: Sequence[type] = (), mmap: Optional[bool] = None,
-                    map_location: Any = "cpu", what: str = "PyTorch checkpoint") -> Any:
+def safe_torch_load(
+    path: PathLike,
+    *,
+    allowed: Sequence[type] = (),
+    mmap: Optional[bool] = None,
+    map_location: Any = "cpu",
+    what: str = "PyTorch checkpoint",
+) -> Any:
     """``torch.load(weights_only=True)`` with ``allowed`` classes, every failure one clear error.
 
     ``mmap`` defaults to memory-mapping zip checkpoints (a 1.75 GB training checkpoint's
@@ -107,12 +113,15 @@ def safe_torch_load(path: PathLike, *, allowed: Sequence[type] = (), mmap: Optio
                 "run. If you trust the file, load it with torch.load(p, weights_only=False) and torch.save only "
                 "its tensors (the state dict) to a new file."
             ) from None
-        raise CheckpointError(f"{path} is not a readable {what} (its pickle data is invalid: {_reason(e)}). It may be "
-                              "truncated or corrupt, or not a checkpoint at all: delete it and download it again."
-                              ) from None
+        raise CheckpointError(
+            f"{path} is not a readable {what} (its pickle data is invalid: {_reason(e)}). It may be "
+            "truncated or corrupt, or not a checkpoint at all: delete it and download it again."
+        ) from None
     except Exception as e:  # noqa: BLE001 -- torch.load on arbitrary bytes raises arbitrary types
-        raise CheckpointError(f"{path} is not a readable {what} ({type(e).__name__}: {_first_line(e)}). It may be "
-                              "truncated or corrupt: delete it and download it again.") from None
+        raise CheckpointError(
+            f"{path} is not a readable {what} ({type(e).__name__}: {_first_line(e)}). It may be "
+            "truncated or corrupt: delete it and download it again."
+        ) from None
 
 
 def _reason(e: BaseException) -> str:

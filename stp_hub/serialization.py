@@ -27,8 +27,17 @@ WEIGHTS_NAME = "model.safetensors"
 CARD_NAME = "README.md"
 FORMAT_VERSION = 1
 
-__all__ = ["CONFIG_NAME", "WEIGHTS_NAME", "FORMAT_VERSION", "save_safetensors_atomic", "safetensors_metadata",
-           "stp_hub_config", "write_stp_hub_dir", "write_encoder", "default_card"]
+__all__ = [
+    "CONFIG_NAME",
+    "WEIGHTS_NAME",
+    "FORMAT_VERSION",
+    "save_safetensors_atomic",
+    "safetensors_metadata",
+    "stp_hub_config",
+    "write_stp_hub_dir",
+    "write_encoder",
+    "default_card",
+]
 
 
 class EncoderLike(Protocol):
@@ -43,8 +52,9 @@ class EncoderLike(Protocol):
     def state_dict(self) -> Mapping[str, torch.Tensor]: ...
 
 
-def save_safetensors_atomic(sd: Mapping[str, torch.Tensor], path: Path,
-                            metadata: Optional[Mapping[str, str]] = None) -> None:
+def save_safetensors_atomic(
+    sd: Mapping[str, torch.Tensor], path: Path, metadata: Optional[Mapping[str, str]] = None
+) -> None:
     from safetensors import SafetensorError
     from safetensors.torch import save_file
 
@@ -56,22 +66,37 @@ def save_safetensors_atomic(sd: Mapping[str, torch.Tensor], path: Path,
 
 
 def safetensors_metadata(arch: ArchConfig, data_config: DataConfig, **extra: Any) -> Dict[str, str]:
-    meta = {"format": "pt", "stp_hub_format": str(FORMAT_VERSION), "layout": "encoder",
-            "arch": json.dumps(arch.to_dict()), "data_config": json.dumps(data_config.to_dict())}
+    meta = {
+        "format": "pt",
+        "stp_hub_format": str(FORMAT_VERSION),
+        "layout": "encoder",
+        "arch": json.dumps(arch.to_dict()),
+        "data_config": json.dumps(data_config.to_dict()),
+    }
     meta.update({k: v if isinstance(v, str) else json.dumps(v) for k, v in extra.items()})
     return meta
 
 
-def stp_hub_config(arch: ArchConfig, data_config: DataConfig, *, name: Optional[str],
-                   timm_name: Optional[str], source: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+def stp_hub_config(
+    arch: ArchConfig,
+    data_config: DataConfig,
+    *,
+    name: Optional[str],
+    timm_name: Optional[str],
+    source: Optional[Mapping[str, Any]] = None,
+) -> Dict[str, Any]:
     """``config.json`` of stp_hub's format; the top-level keys also satisfy timm's hf-hub loader."""
     return {
         "architecture": timm_name or "stp_vit_base_patch16",
         "num_classes": 0,
         "num_features": arch.embed_dim,
         "global_pool": "token",
-        "pretrained_cfg": {**data_config.to_timm(), "input_size": list(data_config.to_timm()["input_size"]),
-                           "num_classes": 0, "license": "apache-2.0"},
+        "pretrained_cfg": {
+            **data_config.to_timm(),
+            "input_size": list(data_config.to_timm()["input_size"]),
+            "num_classes": 0,
+            "license": "apache-2.0",
+        },
         "stp_hub": {
             "format_version": FORMAT_VERSION,
             "model_name": name,
@@ -82,8 +107,13 @@ def stp_hub_config(arch: ArchConfig, data_config: DataConfig, *, name: Optional[
     }
 
 
-def write_stp_hub_dir(sd: Mapping[str, torch.Tensor], out_dir: PathLike, config: Mapping[str, Any],
-                      metadata: Mapping[str, str], card: Optional[str] = None) -> Path:
+def write_stp_hub_dir(
+    sd: Mapping[str, torch.Tensor],
+    out_dir: PathLike,
+    config: Mapping[str, Any],
+    metadata: Mapping[str, str],
+    card: Optional[str] = None,
+) -> Path:
     """Write ``config.json`` + ``model.safetensors`` (+ ``README.md``), each atomically."""
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
@@ -103,14 +133,15 @@ def write_encoder(enc: EncoderLike, save_directory: PathLike, *, card: Union[boo
     (the format is the published encoder layout), so an encoder with one is refused.
     """
     if enc.num_classes:
-        raise InvalidInputError(f"this encoder has a {enc.num_classes}-class head, which stp_hub's format cannot hold; "
-                         "save the head separately (e.g. torch.save(enc.head.state_dict(), 'head.pt')) and call "
-                         "enc.reset_classifier(0) before save_pretrained")
+        raise InvalidInputError(
+            f"this encoder has a {enc.num_classes}-class head, which stp_hub's format cannot hold; "
+            "save the head separately (e.g. torch.save(enc.head.state_dict(), 'head.pt')) and call "
+            "enc.reset_classifier(0) before save_pretrained"
+        )
     variant = variant_for_arch(enc.arch)
     timm_name = variant.timm_name if variant else None
     sd = {k: v.detach().to("cpu", torch.float32) for k, v in enc.state_dict().items()}
-    config = stp_hub_config(enc.arch, enc.data_config, name=enc.model_name, timm_name=timm_name,
-                            source=enc.source_info)
+    config = stp_hub_config(enc.arch, enc.data_config, name=enc.model_name, timm_name=timm_name, source=enc.source_info)
     meta = safetensors_metadata(enc.arch, enc.data_config, source=str(enc.source_info.get("source", "")))
     text: Optional[str] = None
     if card:

@@ -22,8 +22,17 @@ from typing import Optional, Union
 from .errors import InvalidSourceError, SourceNotFoundError, UnknownModelError
 from .registry import get_variant, is_registered, list_models, suggest_names
 
-__all__ = ["HF_HUB_PREFIX", "Source", "RegistrySource", "HubRepoSource", "FileSource", "FolderSource",
-           "parse_source", "is_hub_repo_id", "WEIGHT_SUFFIXES"]
+__all__ = [
+    "HF_HUB_PREFIX",
+    "Source",
+    "RegistrySource",
+    "HubRepoSource",
+    "FileSource",
+    "FolderSource",
+    "parse_source",
+    "is_hub_repo_id",
+    "WEIGHT_SUFFIXES",
+]
 
 #: The prefix of a hub repository in stp_hub's format (``config.json`` + ``model.safetensors``).
 HF_HUB_PREFIX = "hf-hub:"
@@ -87,8 +96,12 @@ def is_hub_repo_id(text: str) -> bool:
 
 
 def _looks_like_path(spec: str) -> bool:
-    return (any(m in spec for m in _PATH_MARKS) or spec.startswith(".")
-            or spec.lower().endswith(WEIGHT_SUFFIXES) or bool(re.match(r"^[A-Za-z]:", spec)))
+    return (
+        any(m in spec for m in _PATH_MARKS)
+        or spec.startswith(".")
+        or spec.lower().endswith(WEIGHT_SUFFIXES)
+        or bool(re.match(r"^[A-Za-z]:", spec))
+    )
 
 
 def _hub_repo(rest: str, spec: str) -> HubRepoSource:
@@ -99,10 +112,12 @@ def _hub_repo(rest: str, spec: str) -> HubRepoSource:
     if not is_hub_repo_id(repo):
         raise InvalidSourceError(
             f"{spec!r}: {repo!r} is not a valid hub repo id. It must be 'owner/name' (letters, digits, "
-            f"'_', '-', '.'; no '--' or '..'; at most 96 characters each), {example}")
+            f"'_', '-', '.'; no '--' or '..'; at most 96 characters each), {example}"
+        )
     if at and not rev:
-        raise InvalidSourceError(f"{spec!r} ends with '@' but gives no revision: drop the '@' or write "
-                                 f"'{HF_HUB_PREFIX}{repo}@main'")
+        raise InvalidSourceError(
+            f"{spec!r} ends with '@' but gives no revision: drop the '@' or write '{HF_HUB_PREFIX}{repo}@main'"
+        )
     return HubRepoSource(repo, rev or None)
 
 
@@ -129,9 +144,10 @@ def parse_source(spec: Union[str, "os.PathLike[str]", Source], *, bare_repo_ids:
     if not spec.strip():
         raise InvalidSourceError(
             f"the model spec is empty: pass a model name ({', '.join(list_models())}), "
-            f"'{HF_HUB_PREFIX}owner/repo', or a path to a checkpoint file or folder")
+            f"'{HF_HUB_PREFIX}owner/repo', or a path to a checkpoint file or folder"
+        )
     if spec.startswith(HF_HUB_PREFIX):
-        return _hub_repo(spec[len(HF_HUB_PREFIX):], spec)
+        return _hub_repo(spec[len(HF_HUB_PREFIX) :], spec)
     if is_registered(spec):
         return RegistrySource(spec)
     found = _existing_path(spec)
@@ -158,6 +174,8 @@ def _existing_path(spec: str) -> Optional[Source]:
     if path.is_file():
         return FileSource(path)
     if path.exists():  # reading (or hashing) a device or FIFO would never end
-        raise InvalidSourceError(f"{spec} is not a regular file (a device, FIFO or socket): pass a weight file or "
-                                 "a folder written by save_pretrained")
+        raise InvalidSourceError(
+            f"{spec} is not a regular file (a device, FIFO or socket): pass a weight file or "
+            "a folder written by save_pretrained"
+        )
     return None

@@ -66,8 +66,10 @@ def full_verification() -> bool:
     if level not in ("", "stat", "full"):
         from .errors import InvalidInputError
 
-        raise InvalidInputError(f"{ENV_VERIFY}={os.environ[ENV_VERIFY]!r} is not a verification level: use 'stat' "
-                                "(the default: re-hash cached files whose stat changed) or 'full' (re-hash every time)")
+        raise InvalidInputError(
+            f"{ENV_VERIFY}={os.environ[ENV_VERIFY]!r} is not a verification level: use 'stat' "
+            "(the default: re-hash cached files whose stat changed) or 'full' (re-hash every time)"
+        )
     return level == "full"
 
 

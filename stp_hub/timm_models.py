@@ -52,8 +52,10 @@ try:
 except ModuleNotFoundError as e:  # timm is the optional [timm] extra
     if e.name != "timm":
         raise
-    raise ModuleNotFoundError("stp_hub's timm entry points need timm, an optional extra: "
-                              "pip install 'stp-hub[timm]' (or pip install timm)", name="timm") from None
+    raise ModuleNotFoundError(
+        "stp_hub's timm entry points need timm, an optional extra: pip install 'stp-hub[timm]' (or pip install timm)",
+        name="timm",
+    ) from None
 
 from .registry import ModelVariant, get_variant
 from .sources import HF_HUB_PREFIX, Source, parse_source
@@ -95,8 +97,10 @@ _SUPPORTED_POOL = ("token", None)
 def _weights_source(cfg: Any, variant: ModelVariant) -> Tuple[Source, Dict[str, Any]]:
     """What to hand the loading pipeline for a resolved pretrained cfg: ``(source, kwargs)``."""
     if cfg.url or cfg.state_dict:
-        raise InvalidInputError(f"{variant.timm_name}: pretrained_cfg 'url'/'state_dict' are not supported; give a local "
-                         "checkpoint with pretrained_cfg_overlay=dict(file='/path/to/stp_vitb_encoder.pth')")
+        raise InvalidInputError(
+            f"{variant.timm_name}: pretrained_cfg 'url'/'state_dict' are not supported; give a local "
+            "checkpoint with pretrained_cfg_overlay=dict(file='/path/to/stp_vitb_encoder.pth')"
+        )
     if cfg.file:
         return parse_source(os.fspath(cfg.file)), {}
     if not cfg.hf_hub_id:  # an architecture without published weights: the loader says so clearly
@@ -106,54 +110,94 @@ def _weights_source(cfg: Any, variant: ModelVariant) -> Tuple[Source, Dict[str, 
     repo, _, revision = str(cfg.hf_hub_id).partition("@")
     published = variant.source.filenames if variant.source else ()
     if cfg.hf_hub_filename and cfg.hf_hub_filename not in published:
-        raise InvalidInputError(f"{variant.timm_name}: hf_hub_filename {cfg.hf_hub_filename!r} is not one of the published "
-                         f"files {list(published)}; download it and pass pretrained_cfg_overlay=dict(file=path)")
+        raise InvalidInputError(
+            f"{variant.timm_name}: hf_hub_filename {cfg.hf_hub_filename!r} is not one of the published "
+            f"files {list(published)}; download it and pass pretrained_cfg_overlay=dict(file=path)"
+        )
     kwargs: Dict[str, Any] = {"revision": revision or None}
     if variant.source is None or repo != variant.source.repo_id:
         kwargs["repo_id"] = repo  # else leave it to the loader (STP_HUB_REPO_ID may override)
     return parse_source(variant.name), kwargs
 
 
-def _create(timm_name: str, pretrained: bool = False, *, pretrained_cfg: Any = None,
-            pretrained_cfg_overlay: Optional[Dict[str, Any]] = None, cache_dir: Any = None, **kwargs: Any):
+def _create(
+    timm_name: str,
+    pretrained: bool = False,
+    *,
+    pretrained_cfg: Any = None,
+    pretrained_cfg_overlay: Optional[Dict[str, Any]] = None,
+    cache_dir: Any = None,
+    **kwargs: Any,
+):
     """timm's builder over :func:`_build` (``features_only`` wrapping, ``pretrained_cfg`` on the model)."""
     from timm.models import resolve_pretrained_cfg
 
-    cfg = resolve_pretrained_cfg(timm_name, pretrained_cfg=pretrained_cfg,
-                                 pretrained_cfg_overlay=pretrained_cfg_overlay)
+    cfg = resolve_pretrained_cfg(
+        timm_name, pretrained_cfg=pretrained_cfg, pretrained_cfg_overlay=pretrained_cfg_overlay
+    )
     if kwargs.get("features_only"):  # timm's ViTs: the last three blocks
         kwargs.setdefault("out_indices", min(3, get_variant(TIMM_TO_VARIANT[timm_name]).arch.depth))
     # pretrained=False: timm's weight loader never runs; _build loads through stp_hub's pipeline
-    return build_model_with_cfg(partial(_build, timm_name, pretrained, cfg, cache_dir), timm_name, pretrained=False,
-                                pretrained_cfg=cfg.to_dict(), feature_cfg=dict(feature_cls="getter"), **kwargs)
+    return build_model_with_cfg(
+        partial(_build, timm_name, pretrained, cfg, cache_dir),
+        timm_name,
+        pretrained=False,
+        pretrained_cfg=cfg.to_dict(),
+        feature_cfg=dict(feature_cls="getter"),
+        **kwargs,
+    )
 
 
-def _build(timm_name: str, pretrained: bool, cfg: Any, cache_dir: Any, *, num_classes: int = 0,
-           frozen: Optional[bool] = None, drop_rate: float = 0.0, drop_path_rate: float = 0.0,
-           global_pool: Optional[str] = None, in_chans: int = 3, img_size: Any = None,
-           dynamic_img_size: bool = True, device: Any = None, dtype: Any = None,
-           pretrained_model_args: Optional[Dict[str, Any]] = None, **kwargs: Any):
+def _build(
+    timm_name: str,
+    pretrained: bool,
+    cfg: Any,
+    cache_dir: Any,
+    *,
+    num_classes: int = 0,
+    frozen: Optional[bool] = None,
+    drop_rate: float = 0.0,
+    drop_path_rate: float = 0.0,
+    global_pool: Optional[str] = None,
+    in_chans: int = 3,
+    img_size: Any = None,
+    dynamic_img_size: bool = True,
+    device: Any = None,
+    dtype: Any = None,
+    pretrained_model_args: Optional[Dict[str, Any]] = None,
+    **kwargs: Any,
+):
     from .encoder import build_encoder, resolve_dtype
     from .weights import load_weights
 
     variant = get_variant(TIMM_TO_VARIANT[timm_name])
     if kwargs:
-        raise InvalidInputTypeError(f"{timm_name}() got unsupported arguments {sorted(kwargs)}; supported: num_classes, frozen, "
-                        "drop_rate, drop_path_rate, global_pool='token', features_only, out_indices, device, dtype, "
-                        "cache_dir")
+        raise InvalidInputTypeError(
+            f"{timm_name}() got unsupported arguments {sorted(kwargs)}; supported: num_classes, frozen, "
+            "drop_rate, drop_path_rate, global_pool='token', features_only, out_indices, device, dtype, "
+            "cache_dir"
+        )
     if global_pool not in _SUPPORTED_POOL:
-        raise InvalidInputError(f"{timm_name}: global_pool={global_pool!r} is not supported; STP's feature is the [CLS] "
-                         "token ('token'); use forward_tokens / forward_feature_map for other poolings")
+        raise InvalidInputError(
+            f"{timm_name}: global_pool={global_pool!r} is not supported; STP's feature is the [CLS] "
+            "token ('token'); use forward_tokens / forward_feature_map for other poolings"
+        )
     if in_chans != 3:
         raise InvalidInputError(f"{timm_name}: in_chans must be 3 (RGB), got {in_chans}")
     if not dynamic_img_size:
-        raise InvalidInputError(f"{timm_name}: STP encoders always accept any image size that is a multiple of "
-                         f"{variant.arch.patch_size} (the sin-cos table is regenerated); dynamic_img_size=False "
-                         "is not supported")
-    if img_size is not None and tuple(img_size if isinstance(img_size, (tuple, list)) else (img_size,) * 2) != (
-            variant.arch.img_size,) * 2:
-        raise InvalidInputError(f"{timm_name}: img_size is fixed at {variant.arch.img_size} (the stored table's grid); "
-                         f"inputs of any multiple of {variant.arch.patch_size} work at run time without it")
+        raise InvalidInputError(
+            f"{timm_name}: STP encoders always accept any image size that is a multiple of "
+            f"{variant.arch.patch_size} (the sin-cos table is regenerated); dynamic_img_size=False "
+            "is not supported"
+        )
+    if (
+        img_size is not None
+        and tuple(img_size if isinstance(img_size, (tuple, list)) else (img_size,) * 2) != (variant.arch.img_size,) * 2
+    ):
+        raise InvalidInputError(
+            f"{timm_name}: img_size is fixed at {variant.arch.img_size} (the stored table's grid); "
+            f"inputs of any multiple of {variant.arch.patch_size} work at run time without it"
+        )
     if num_classes < 0:
         raise InvalidInputError(f"num_classes must be >= 0, got {num_classes}")
 
@@ -163,8 +207,10 @@ def _build(timm_name: str, pretrained: bool, cfg: Any, cache_dir: Any, *, num_cl
         # hf-hub:/local-dir: name a saved model whose own config holds the architecture (its
         # "architecture" key only picks this entry point); a named architecture must match.
         if w.arch != variant.arch and cfg.source not in ("hf-hub", "local-dir"):
-            raise InvalidInputError(f"{timm_name} is {variant.name} ({variant.arch}), but the weights at {source} are "
-                             f"{w.arch}; use the matching timm name or stp_hub.load_stp({str(source)!r})")
+            raise InvalidInputError(
+                f"{timm_name} is {variant.name} ({variant.arch}), but the weights at {source} are "
+                f"{w.arch}; use the matching timm name or stp_hub.load_stp({str(source)!r})"
+            )
         enc = build_encoder(w.arch, w.state_dict, data_config=w.data_config, name=w.name)
         enc.source_info = w.source_info
     else:
@@ -188,8 +234,10 @@ def _build(timm_name: str, pretrained: bool, cfg: Any, cache_dir: Any, *, num_cl
     if device is not None or dtype is not None:
         enc.to(device=device, dtype=resolve_dtype(dtype))
     # what timm's FeatureGetterNet reads: one entry per block, embed_dim channels at the patch stride
-    info = [dict(module=f"blocks.{i}", num_chs=enc.arch.embed_dim, reduction=enc.arch.patch_size)
-            for i in range(enc.arch.depth)]
+    info = [
+        dict(module=f"blocks.{i}", num_chs=enc.arch.embed_dim, reduction=enc.arch.patch_size)
+        for i in range(enc.arch.depth)
+    ]
     setattr(enc, "feature_info", info)  # noqa: B010 -- a plain attribute on a module (mypy sees Module|Tensor)
     return enc
 

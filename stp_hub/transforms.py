@@ -46,8 +46,10 @@ _DTYPE_FIX = "use uint8 (0-255) or float in [0, 1]"
 
 def _dtype_error(dtype: Any) -> InvalidInputError:
     name = str(dtype).replace("torch.", "")
-    hint = {"uint16": " (16-bit pixels: x / 65535 as float, or (x // 257).astype(np.uint8))",
-            "bool": " (a mask: x.astype(np.uint8) * 255)"}.get(name, "")
+    hint = {
+        "uint16": " (16-bit pixels: x / 65535 as float, or (x // 257).astype(np.uint8))",
+        "bool": " (a mask: x.astype(np.uint8) * 255)",
+    }.get(name, "")
     return InvalidInputError(f"unsupported image dtype {name}: {_DTYPE_FIX}{hint}")
 
 
@@ -90,8 +92,10 @@ def _to_nchw(t: torch.Tensor, channels_last: bool) -> torch.Tensor:
         other = "one CHW image: pass x.transpose(1, 2, 0)" if channels_last and first else ""
         gray = "x[..., None]" if channels_last else "x[:, None]"
         ways = [w for w in (other, f"{shape[0]} grayscale frames: pass {gray} (a batch with a channel axis)") if w]
-        raise InvalidInputError(f"ambiguous image shape {shape}: a 3-D {kind} (one image, 1, 3 or 4 channels), "
-                                f"and this shape is not. If it is {' If it is '.join(w + '.' for w in ways)}")
+        raise InvalidInputError(
+            f"ambiguous image shape {shape}: a 3-D {kind} (one image, 1, 3 or 4 channels), "
+            f"and this shape is not. If it is {' If it is '.join(w + '.' for w in ways)}"
+        )
     if t.ndim == 4:
         first, last = shape[1] in _CHANNELS, shape[-1] in _CHANNELS
         if last and (channels_last or not first):
@@ -166,24 +170,34 @@ class Preprocessor:
             return parts
         if isinstance(images, (np.ndarray, torch.Tensor)):
             return _parse_array(images)
-        hint = (" (open image files first, e.g. stp_hub.transforms.load_image(path))"
-                if isinstance(images, (str, os.PathLike)) else "")
-        raise InvalidInputTypeError(f"unsupported image input {type(images).__name__}: pass a PIL image, a list of "
-                                    f"them, a numpy array or a torch tensor{hint}")
+        hint = (
+            " (open image files first, e.g. stp_hub.transforms.load_image(path))"
+            if isinstance(images, (str, os.PathLike))
+            else ""
+        )
+        raise InvalidInputTypeError(
+            f"unsupported image input {type(images).__name__}: pass a PIL image, a list of "
+            f"them, a numpy array or a torch tensor{hint}"
+        )
 
     def _one(self, img: Any, i: int) -> torch.Tensor:
         if _is_pil(img):
             return _pil_to_chw(img)[None]
         if isinstance(img, (np.ndarray, torch.Tensor)):
             if img.ndim not in (2, 3):
-                raise InvalidInputError(f"item {i} of the list has shape {tuple(img.shape)}: list items must be "
-                                        "single images (HW, HWC or CHW); pass a batch as one array instead")
+                raise InvalidInputError(
+                    f"item {i} of the list has shape {tuple(img.shape)}: list items must be "
+                    "single images (HW, HWC or CHW); pass a batch as one array instead"
+                )
             try:
                 return _parse_array(img)
             except InvalidInputError as e:
                 raise InvalidInputError(f"item {i} of the list: {e}") from None
-        hint = (": open image files first, e.g. stp_hub.transforms.load_image(path)"
-                if isinstance(img, (str, os.PathLike)) else "")
+        hint = (
+            ": open image files first, e.g. stp_hub.transforms.load_image(path)"
+            if isinstance(img, (str, os.PathLike))
+            else ""
+        )
         raise InvalidInputTypeError(f"item {i} of the list is a {type(img).__name__}, not an image{hint}")
 
     # -------------------------------------------------------------- resizing
@@ -199,7 +213,7 @@ class Preprocessor:
             rh, rw = max(th, rh), max(tw, rw)
             x = self._interp(x, (rh, rw))
             top, left = int(round((rh - th) / 2.0)), int(round((rw - tw) / 2.0))
-            return x[..., top:top + th, left:left + tw]
+            return x[..., top : top + th, left : left + tw]
         return self._interp(x, (th, tw))
 
     def _interp(self, x: torch.Tensor, size: Tuple[int, int]) -> torch.Tensor:
@@ -219,8 +233,9 @@ class Preprocessor:
         return y.clamp_(0.0, 1.0)
 
     # -------------------------------------------------------------- normalising
-    def normalise(self, x: torch.Tensor, device: Union[str, torch.device, None] = None,
-                  dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def normalise(
+        self, x: torch.Tensor, device: Union[str, torch.device, None] = None, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
         """uint8 or [0, 1] float at the input size -> ``(x/255 - mean)/std`` in ``dtype``."""
         if device is not None:
             x = x.to(device, non_blocking=True)
@@ -230,14 +245,20 @@ class Preprocessor:
         y = torch.addcmul(-self._mean_over_std.to(x.device), x.to(torch.float32), scale)
         return y.to(dtype)
 
-    def batches(self, images: ImageInput, batch_size: int, device: Union[str, torch.device, None] = None,
-                dtype: torch.dtype = torch.float32) -> Iterator[torch.Tensor]:
+    def batches(
+        self,
+        images: ImageInput,
+        batch_size: int,
+        device: Union[str, torch.device, None] = None,
+        dtype: torch.dtype = torch.float32,
+    ) -> Iterator[torch.Tensor]:
         """Yield normalised ``(B, 3, H, W)`` batches; resizing happens per batch."""
         for x in self.resize_batches(self.as_images(images), batch_size):
             yield self.normalise(x, device, dtype)
 
-    def resize_batches(self, parsed: Union[torch.Tensor, List[torch.Tensor]],
-                       batch_size: int) -> Iterator[torch.Tensor]:
+    def resize_batches(
+        self, parsed: Union[torch.Tensor, List[torch.Tensor]], batch_size: int
+    ) -> Iterator[torch.Tensor]:
         """Yield ``(B, 3, H, W)`` batches of :meth:`as_images` output at the input size, not normalised.
 
         Values stay uint8 (or [0, 1] float), so a caller can fold the normalisation into its
@@ -245,23 +266,29 @@ class Preprocessor:
         """
         if isinstance(parsed, torch.Tensor):
             for i in range(0, parsed.shape[0], batch_size):
-                yield self.resize(parsed[i:i + batch_size])
+                yield self.resize(parsed[i : i + batch_size])
         else:
             for i in range(0, len(parsed), batch_size):
-                yield torch.cat([self.resize(p) for p in parsed[i:i + batch_size]], 0)
+                yield torch.cat([self.resize(p) for p in parsed[i : i + batch_size]], 0)
 
     def num_images(self, images: ImageInput) -> int:
         parsed = self.as_images(images)
         return parsed.shape[0] if isinstance(parsed, torch.Tensor) else len(parsed)
 
-    def __call__(self, images: ImageInput, device: Union[str, torch.device, None] = None,
-                 dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    def __call__(
+        self, images: ImageInput, device: Union[str, torch.device, None] = None, dtype: torch.dtype = torch.float32
+    ) -> torch.Tensor:
         """All images as one normalised batch."""
         return torch.cat(list(self.batches(images, 1 << 30, device, dtype)), 0)
 
 
-def preprocess(images: ImageInput, data_config: Optional[DataConfig] = None, *,
-               device: Union[str, torch.device, None] = None, dtype: torch.dtype = torch.float32) -> torch.Tensor:
+def preprocess(
+    images: ImageInput,
+    data_config: Optional[DataConfig] = None,
+    *,
+    device: Union[str, torch.device, None] = None,
+    dtype: torch.dtype = torch.float32,
+) -> torch.Tensor:
     """Functional form of :class:`Preprocessor` with the published data config by default."""
     return Preprocessor(data_config or DataConfig())(images, device=device, dtype=dtype)
 

@@ -28,7 +28,16 @@ from torch.utils.checkpoint import checkpoint
 
 from .errors import InvalidInputError
 
-__all__ = ["DropPath", "PatchEmbed", "Attention", "Mlp", "Block", "VisionTransformer", "drop_path_rates", "take_indices"]
+__all__ = [
+    "DropPath",
+    "PatchEmbed",
+    "Attention",
+    "Mlp",
+    "Block",
+    "VisionTransformer",
+    "drop_path_rates",
+    "take_indices",
+]
 
 
 class DropPath(nn.Module):
@@ -63,8 +72,9 @@ class PatchEmbed(nn.Module):
     flatten = False
     dynamic_img_pad = False
 
-    def __init__(self, img_size: Union[int, Tuple[int, int]] = 224, patch_size: int = 16, in_chans: int = 3,
-                 embed_dim: int = 768) -> None:
+    def __init__(
+        self, img_size: Union[int, Tuple[int, int]] = 224, patch_size: int = 16, in_chans: int = 3, embed_dim: int = 768
+    ) -> None:
         super().__init__()
         self.img_size = (img_size, img_size) if isinstance(img_size, int) else tuple(img_size)
         self.patch_size = (patch_size, patch_size)
@@ -93,15 +103,16 @@ class Attention(nn.Module):
     explicitly, which the pre-training engine prefers on CPU for its backward pass.
     """
 
-    def __init__(self, dim: int, num_heads: int = 8, qkv_bias: bool = False, attn_drop: float = 0.0,
-                 proj_drop: float = 0.0) -> None:
+    def __init__(
+        self, dim: int, num_heads: int = 8, qkv_bias: bool = False, attn_drop: float = 0.0, proj_drop: float = 0.0
+    ) -> None:
         super().__init__()
         if dim % num_heads:
             raise InvalidInputError(f"embed dim {dim} is not divisible by {num_heads} heads")
         self.num_heads = num_heads
         self.head_dim = dim // num_heads
         self.attn_dim = dim
-        self.scale = self.head_dim ** -0.5
+        self.scale = self.head_dim**-0.5
         self.fused_attn = True
         self.qkv = nn.Linear(dim, dim * 3, bias=qkv_bias)
         self.q_norm = nn.Identity()
@@ -116,13 +127,15 @@ class Attention(nn.Module):
         q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
         q, k = self.q_norm(q), self.k_norm(k)
         if self.fused_attn:
-            x = F.scaled_dot_product_attention(q, k, v, attn_mask=attn_mask,
-                                               dropout_p=self.attn_drop.p if self.training else 0.0)
+            x = F.scaled_dot_product_attention(
+                q, k, v, attn_mask=attn_mask, dropout_p=self.attn_drop.p if self.training else 0.0
+            )
         else:
             attn = (q * self.scale) @ k.transpose(-2, -1)
             if attn_mask is not None:
-                attn = (attn.masked_fill(~attn_mask, float("-inf")) if attn_mask.dtype == torch.bool
-                        else attn + attn_mask)
+                attn = (
+                    attn.masked_fill(~attn_mask, float("-inf")) if attn_mask.dtype == torch.bool else attn + attn_mask
+                )
             x = self.attn_drop(attn.softmax(dim=-1)) @ v
         x = self.norm(x.transpose(1, 2).reshape(b, n, self.attn_dim))
         return self.proj_drop(self.proj(x))
@@ -131,8 +144,13 @@ class Attention(nn.Module):
 class Mlp(nn.Module):
     """``fc1 -> GELU -> fc2``, with timm's names (``drop1``, ``norm``, ``drop2`` are no-ops here)."""
 
-    def __init__(self, in_features: int, hidden_features: Optional[int] = None,
-                 act_layer: Callable[[], nn.Module] = nn.GELU, drop: float = 0.0) -> None:
+    def __init__(
+        self,
+        in_features: int,
+        hidden_features: Optional[int] = None,
+        act_layer: Callable[[], nn.Module] = nn.GELU,
+        drop: float = 0.0,
+    ) -> None:
         super().__init__()
         hidden_features = hidden_features or in_features
         self.fc1 = nn.Linear(in_features, hidden_features)
@@ -149,9 +167,16 @@ class Mlp(nn.Module):
 class Block(nn.Module):
     """Pre-norm transformer block: ``x + attn(norm1(x))``, then ``x + mlp(norm2(x))``."""
 
-    def __init__(self, dim: int, num_heads: int, mlp_ratio: float = 4.0, qkv_bias: bool = False,
-                 drop_path: float = 0.0, norm_layer: Callable[[int], nn.Module] = nn.LayerNorm,
-                 act_layer: Callable[[], nn.Module] = nn.GELU) -> None:
+    def __init__(
+        self,
+        dim: int,
+        num_heads: int,
+        mlp_ratio: float = 4.0,
+        qkv_bias: bool = False,
+        drop_path: float = 0.0,
+        norm_layer: Callable[[int], nn.Module] = nn.LayerNorm,
+        act_layer: Callable[[], nn.Module] = nn.GELU,
+    ) -> None:
         super().__init__()
         self.norm1 = norm_layer(dim)
         self.attn = Attention(dim, num_heads=num_heads, qkv_bias=qkv_bias)
@@ -211,11 +236,21 @@ class VisionTransformer(nn.Module):
     no_embed_class = False
     dynamic_img_size = True
 
-    def __init__(self, img_size: int = 224, patch_size: int = 16, in_chans: int = 3, embed_dim: int = 768,
-                 depth: int = 12, num_heads: int = 12, mlp_ratio: float = 4.0, qkv_bias: bool = True,
-                 num_classes: int = 0, drop_path_rate: float = 0.0,
-                 norm_layer: Callable[[int], nn.Module] = partial(nn.LayerNorm, eps=1e-6),
-                 weight_init: str = "") -> None:
+    def __init__(
+        self,
+        img_size: int = 224,
+        patch_size: int = 16,
+        in_chans: int = 3,
+        embed_dim: int = 768,
+        depth: int = 12,
+        num_heads: int = 12,
+        mlp_ratio: float = 4.0,
+        qkv_bias: bool = True,
+        num_classes: int = 0,
+        drop_path_rate: float = 0.0,
+        norm_layer: Callable[[int], nn.Module] = partial(nn.LayerNorm, eps=1e-6),
+        weight_init: str = "",
+    ) -> None:
         super().__init__()
         self.num_classes = num_classes
         self.embed_dim = self.num_features = self.head_hidden_size = embed_dim
@@ -228,8 +263,12 @@ class VisionTransformer(nn.Module):
         self.patch_drop = nn.Identity()
         self.norm_pre = nn.Identity()
         rates = drop_path_rates(drop_path_rate, depth)
-        self.blocks = nn.Sequential(*[Block(embed_dim, num_heads, mlp_ratio, qkv_bias=qkv_bias, drop_path=r,
-                                            norm_layer=norm_layer) for r in rates])
+        self.blocks = nn.Sequential(
+            *[
+                Block(embed_dim, num_heads, mlp_ratio, qkv_bias=qkv_bias, drop_path=r, norm_layer=norm_layer)
+                for r in rates
+            ]
+        )
         self.norm = norm_layer(embed_dim)
         self.fc_norm = nn.Identity()
         self.head_drop = nn.Dropout(0.0)
@@ -252,8 +291,10 @@ class VisionTransformer(nn.Module):
     @torch.jit.ignore
     def group_matcher(self, coarse: bool = False) -> Dict[str, Any]:
         """Parameter groups for timm's layer-wise LR decay (``param_groups_layer_decay``)."""
-        return dict(stem=r"^cls_token|reg_token|pos_embed|patch_embed|norm_pre",
-                    blocks=[(r"^blocks\.(\d+)", None), (r"^norm", (99999,))])
+        return dict(
+            stem=r"^cls_token|reg_token|pos_embed|patch_embed|norm_pre",
+            blocks=[(r"^blocks\.(\d+)", None), (r"^norm", (99999,))],
+        )
 
     @torch.jit.ignore
     def set_grad_checkpointing(self, enable: bool = True) -> None:
@@ -270,8 +311,11 @@ class VisionTransformer(nn.Module):
             raise InvalidInputError(f"global_pool={global_pool!r} is not supported: STP's feature is the [CLS] token")
         ref = self.cls_token
         self.num_classes = num_classes
-        self.head = (nn.Linear(self.embed_dim, num_classes, device=ref.device, dtype=ref.dtype)
-                     if num_classes > 0 else nn.Identity())
+        self.head = (
+            nn.Linear(self.embed_dim, num_classes, device=ref.device, dtype=ref.dtype)
+            if num_classes > 0
+            else nn.Identity()
+        )
         self.head.train(self.training)
 
     # ------------------------------------------------------------------ forward
@@ -307,10 +351,17 @@ class VisionTransformer(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return self.forward_head(self.forward_features(x))
 
-    def forward_intermediates(self, x: torch.Tensor, indices: Union[int, Sequence[int], None] = None,
-                              return_prefix_tokens: bool = False, norm: bool = False, stop_early: bool = False,
-                              output_fmt: str = "NCHW", intermediates_only: bool = False,
-                              output_dict: bool = False) -> Any:
+    def forward_intermediates(
+        self,
+        x: torch.Tensor,
+        indices: Union[int, Sequence[int], None] = None,
+        return_prefix_tokens: bool = False,
+        norm: bool = False,
+        stop_early: bool = False,
+        output_fmt: str = "NCHW",
+        intermediates_only: bool = False,
+        output_dict: bool = False,
+    ) -> Any:
         """timm's ``forward_intermediates``: the outputs of chosen blocks, as maps (NCHW) or tokens (NLC).
 
         Returns ``(final_tokens, intermediates)``, only the intermediates, or a dict with timm's
@@ -321,7 +372,7 @@ class VisionTransformer(nn.Module):
         picked, last = take_indices(len(self.blocks), indices)
         b, _, height, width = x.shape
         x = self.norm_pre(self.patch_drop(self._pos_embed(self.patch_embed(x))))
-        blocks = self.blocks[:last + 1] if stop_early else self.blocks
+        blocks = self.blocks[: last + 1] if stop_early else self.blocks
         inter = []
         for i, h in enumerate(self._run_blocks(x, blocks)):
             x = h

@@ -45,15 +45,25 @@ def untrained_variant(spec: Union[PathLike, Source]) -> ModelVariant:
     """The variant to build with random weights (``pretrained=False``): registry names only."""
     src = parse_source(spec)
     if not isinstance(src, RegistrySource):
-        raise InvalidInputError("pretrained=False only applies to model names; a path or hub repo always loads its weights")
+        raise InvalidInputError(
+            "pretrained=False only applies to model names; a path or hub repo always loads its weights"
+        )
     return get_variant(src.name)
 
 
-def load_weights(spec: Union[PathLike, Source], *, arch: Optional[ArchConfig] = None,
-                 dtype: Optional[torch.dtype] = None, revision: Optional[str] = None,
-                 repo_id: Optional[str] = None, cache_dir: Optional[PathLike] = None,
-                 local_files_only: Optional[bool] = None, token: Union[str, bool, None] = None,
-                 stp_cache_dir: Optional[PathLike] = None, force_download: bool = False) -> LoadedWeights:
+def load_weights(
+    spec: Union[PathLike, Source],
+    *,
+    arch: Optional[ArchConfig] = None,
+    dtype: Optional[torch.dtype] = None,
+    revision: Optional[str] = None,
+    repo_id: Optional[str] = None,
+    cache_dir: Optional[PathLike] = None,
+    local_files_only: Optional[bool] = None,
+    token: Union[str, bool, None] = None,
+    stp_cache_dir: Optional[PathLike] = None,
+    force_download: bool = False,
+) -> LoadedWeights:
     """Resolve, download (verified), read and check the weights a spec names.
 
     ``dtype`` casts safetensors while they are read (a bf16 load never holds the float32
@@ -65,8 +75,14 @@ def load_weights(spec: Union[PathLike, Source], *, arch: Optional[ArchConfig] = 
     hub_opts: Dict[str, Any] = {"cache_dir": cache_dir, "token": token, "local_files_only": local_files_only}
     if isinstance(src, HubRepoSource):
         rev = src.revision or revision
-        files = hub.fetch_repo_files(src.repo_id, [WEIGHTS_NAME], optional=["config.json"], revision=rev,
-                                     force_download=force_download, **hub_opts)
+        files = hub.fetch_repo_files(
+            src.repo_id,
+            [WEIGHTS_NAME],
+            optional=["config.json"],
+            revision=rev,
+            force_download=force_download,
+            **hub_opts,
+        )
         path = files[WEIGHTS_NAME]
         etag = hub.hub_blob_etag(path)
         rf = hub.ResolvedFile(path, f"etag:{etag}" if etag else "", src.repo_id, WEIGHTS_NAME, rev or "main")
@@ -76,8 +92,9 @@ def load_weights(spec: Union[PathLike, Source], *, arch: Optional[ArchConfig] = 
     if isinstance(src, RegistrySource):
         variant = get_variant(src.name)
         published = resolve_source(variant, repo_id=repo_id or src.repo_id, revision=revision)
-        rf = hub.fetch_published(published, force_download=force_download,
-                                 what=f"the pretrained weights of {variant.name!r}", **hub_opts)
+        rf = hub.fetch_published(
+            published, force_download=force_download, what=f"the pretrained weights of {variant.name!r}", **hub_opts
+        )
         sd, info = load_encoder_file(rf, arch or variant.arch, stp_cache_dir, dtype=dtype, hub_opts=hub_opts)
         return _finish(sd, info.pop("_arch"), variant.data, variant.name, info)
     if isinstance(src, FolderSource) or src.path.suffix == ".safetensors":
@@ -87,9 +104,14 @@ def load_weights(spec: Union[PathLike, Source], *, arch: Optional[ArchConfig] = 
     return _finish(sd, info.pop("_arch"), None, None, info)
 
 
-def load_encoder_file(rf: hub.ResolvedFile, arch: Optional[ArchConfig], stp_cache_dir: Optional[PathLike] = None,
-                      *, dtype: Optional[torch.dtype] = None, hub_opts: Optional[Dict[str, Any]] = None,
-                      ) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
+def load_encoder_file(
+    rf: hub.ResolvedFile,
+    arch: Optional[ArchConfig],
+    stp_cache_dir: Optional[PathLike] = None,
+    *,
+    dtype: Optional[torch.dtype] = None,
+    hub_opts: Optional[Dict[str, Any]] = None,
+) -> Tuple[Dict[str, torch.Tensor], Dict[str, Any]]:
     """Checked encoder tensors of a ``.pth``-family file, through the converted cache.
 
     The first read converts the encoder to safetensors in stp_hub's cache; later reads are
@@ -105,8 +127,14 @@ def load_encoder_file(rf: hub.ResolvedFile, arch: Optional[ArchConfig], stp_cach
         found = _read_cached(cached, arch, dtype, cache, identity)
         if found is not None:
             sd, found_arch, container = found
-            return sd, {"source": rf.describe(), "identity": identity, "file": str(rf.path),
-                        "converted": str(cached), "container": container, "_arch": found_arch}
+            return sd, {
+                "source": rf.describe(),
+                "identity": identity,
+                "file": str(rf.path),
+                "converted": str(cached),
+                "container": container,
+                "_arch": found_arch,
+            }
 
     def read(f: hub.ResolvedFile) -> Tuple[hub.ResolvedFile, Checkpoint, Dict[str, torch.Tensor], ArchConfig]:
         ckpt = read_checkpoint(f.path)
@@ -114,24 +142,37 @@ def load_encoder_file(rf: hub.ResolvedFile, arch: Optional[ArchConfig], stp_cach
         return f, ckpt, sd, found_arch
 
     rf, ckpt, sd, found_arch = hub.use_verified(rf, read, **(hub_opts or {}))
-    info: Dict[str, Any] = {"source": rf.describe(), "identity": identity, "file": str(rf.path),
-                            "container": ckpt.container,
-                            "epoch": ckpt.metadata.get("epoch", ckpt.metadata.get("source_epoch")),
-                            "_arch": found_arch}
+    info: Dict[str, Any] = {
+        "source": rf.describe(),
+        "identity": identity,
+        "file": str(rf.path),
+        "container": ckpt.container,
+        "epoch": ckpt.metadata.get("epoch", ckpt.metadata.get("source_epoch")),
+        "_arch": found_arch,
+    }
     slot = cache.slot(identity)
     try:
         variant = variant_for_arch(found_arch)
-        save_safetensors_atomic(sd, slot, safetensors_metadata(
-            found_arch, variant.data if variant else DataConfig(), source=rf.describe(), identity=identity,
-            source_container=ckpt.container))
+        save_safetensors_atomic(
+            sd,
+            slot,
+            safetensors_metadata(
+                found_arch,
+                variant.data if variant else DataConfig(),
+                source=rf.describe(),
+                identity=identity,
+                source_container=ckpt.container,
+            ),
+        )
         info["converted"] = str(cache.commit(identity, rf.describe()))
     except OSError as e:  # a read-only or full cache must not stop the load
         logger.warning("could not cache a safetensors copy at %s: %s", slot, e)
     return sd, info
 
 
-def _read_cached(path: Any, arch: Optional[ArchConfig], dtype: Optional[torch.dtype], cache: hub.ConvertedCache,
-                 identity: str) -> Optional[Tuple[Dict[str, torch.Tensor], ArchConfig, str]]:
+def _read_cached(
+    path: Any, arch: Optional[ArchConfig], dtype: Optional[torch.dtype], cache: hub.ConvertedCache, identity: str
+) -> Optional[Tuple[Dict[str, torch.Tensor], ArchConfig, str]]:
     try:
         ckpt = read_checkpoint(path, dtype=dtype)
     except CheckpointError as e:  # verified bytes that do not read: the entry itself is bad
@@ -153,8 +194,9 @@ def _from_checkpoint(ckpt: Checkpoint, arch: Optional[ArchConfig], info: Dict[st
     return _finish(sd, found_arch, ckpt.data_config, name, {**info, "container": ckpt.container})
 
 
-def _finish(sd: Dict[str, torch.Tensor], arch: ArchConfig, data: Optional[DataConfig], name: Optional[str],
-            info: Dict[str, Any]) -> LoadedWeights:
+def _finish(
+    sd: Dict[str, torch.Tensor], arch: ArchConfig, data: Optional[DataConfig], name: Optional[str], info: Dict[str, Any]
+) -> LoadedWeights:
     variant = variant_for_arch(arch)
     if data is None:
         data = variant.data if variant else DataConfig(input_size=(arch.img_size, arch.img_size))

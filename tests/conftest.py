@@ -52,17 +52,21 @@ def pytest_report_header(config):
     import torch
 
     tmp, free = _free_disk_gib(config)
-    return [f"torch {torch.__version__}, threads {torch.get_num_threads()}, cpus {os.cpu_count()}",
-            f"free disk under {tmp}: {free:.1f} GiB (the full run needs ~{_PEAK_DISK_GIB} GiB)"]
+    return [
+        f"torch {torch.__version__}, threads {torch.get_num_threads()}, cpus {os.cpu_count()}",
+        f"free disk under {tmp}: {free:.1f} GiB (the full run needs ~{_PEAK_DISK_GIB} GiB)",
+    ]
 
 
 def pytest_sessionstart(session):
     """Say up front (even under -q) when the disk cannot hold the full-size checkpoints."""
     tmp, free = _free_disk_gib(session.config)
     if free < _PEAK_DISK_GIB:
-        sys.stderr.write(f"\nWARNING: only {free:.1f} GiB free under {tmp}; the full-size ViT-B checkpoint "
-                         f"tests need ~{_PEAK_DISK_GIB} GiB and will fail with 'No space left on device'. "
-                         "Point --basetemp (or TMPDIR) at a larger disk.\n")
+        sys.stderr.write(
+            f"\nWARNING: only {free:.1f} GiB free under {tmp}; the full-size ViT-B checkpoint "
+            f"tests need ~{_PEAK_DISK_GIB} GiB and will fail with 'No space left on device'. "
+            "Point --basetemp (or TMPDIR) at a larger disk.\n"
+        )
 
 
 @pytest.fixture()
@@ -74,4 +78,3 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
-

@@ -37,4 +37,4 @@ _LAZY: Dict[str, str] = {
 __all__ = sorted(_LAZY)
 
 
-__getattr__, __dir__ = lazy_attributes('stp_hub.adapters', _LAZY, globals())
+__getattr__, __dir__ = lazy_attributes("stp_hub.adapters", _LAZY, globals())

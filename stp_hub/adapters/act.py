@@ -90,15 +90,25 @@ class STPBackbone(nn.Module):
     scale: torch.Tensor  # buffers, registered in __init__
     shift: torch.Tensor
 
-    def __init__(self, encoder: STPEncoder, *, input_mean: Optional[Sequence[float]] = IMAGENET_MEAN,
-                 input_std: Optional[Sequence[float]] = IMAGENET_STD, resize: Optional[Tuple[int, int]] = None,
-                 pool: int = 1, key: str = "feature_map") -> None:
+    def __init__(
+        self,
+        encoder: STPEncoder,
+        *,
+        input_mean: Optional[Sequence[float]] = IMAGENET_MEAN,
+        input_std: Optional[Sequence[float]] = IMAGENET_STD,
+        resize: Optional[Tuple[int, int]] = None,
+        pool: int = 1,
+        key: str = "feature_map",
+    ) -> None:
         super().__init__()
         if not hasattr(encoder, "forward_feature_map"):
-            raise InvalidInputTypeError(f"STPBackbone wraps an STPEncoder (from stp_hub.load_stp), got {type(encoder).__name__}")
+            raise InvalidInputTypeError(
+                f"STPBackbone wraps an STPEncoder (from stp_hub.load_stp), got {type(encoder).__name__}"
+            )
         if (input_mean is None) != (input_std is None):
-            raise InvalidInputError("give both input_mean and input_std (how inputs are normalised), or neither "
-                             "(inputs in [0, 1])")
+            raise InvalidInputError(
+                "give both input_mean and input_std (how inputs are normalised), or neither (inputs in [0, 1])"
+            )
         if pool < 1:
             raise InvalidInputError(f"pool must be >= 1, got {pool}")
         if resize is not None:
@@ -112,8 +122,9 @@ class STPBackbone(nn.Module):
         self.key = key
         #: The one image-to-feature path; inputs arrive resized and normalised, so nothing is redone.
         #: The map keeps the encoder's dtype and device; autograd runs when the encoder is unfrozen.
-        self.extractor = FeatureExtractor(encoder, output="feature_map", batch_size=None, out_dtype=None,
-                                          out_device=None, normalised=True)
+        self.extractor = FeatureExtractor(
+            encoder, output="feature_map", batch_size=None, out_dtype=None, out_device=None, normalised=True
+        )
         in_mean = torch.zeros(3) if input_mean is None else torch.tensor(list(input_mean), dtype=torch.float32)
         in_std = torch.ones(3) if input_std is None else torch.tensor(list(input_std), dtype=torch.float32)
         mean = torch.tensor(encoder.data_config.mean, dtype=torch.float32)
@@ -139,28 +150,35 @@ class STPBackbone(nn.Module):
 
     def forward(self, x: torch.Tensor) -> Dict[str, torch.Tensor]:
         if not isinstance(x, torch.Tensor) or x.ndim != 4:
-            raise InvalidInputError(f"expected one camera's image batch (B, 3, H, W), got "
-                             f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}")
+            raise InvalidInputError(
+                f"expected one camera's image batch (B, 3, H, W), got "
+                f"{tuple(x.shape) if isinstance(x, torch.Tensor) else type(x).__name__}"
+            )
         if self.renormalise:
             x = x.float() * self.scale.to(x.device) + self.shift.to(x.device)
         if self.resize is not None and tuple(x.shape[-2:]) != self.resize:
             x = F.interpolate(x.float(), size=self.resize, mode="bilinear", align_corners=False, antialias=True)
         p = self.encoder.patch_size
         if x.shape[-2] % p or x.shape[-1] % p:
-            raise InvalidInputError(f"image size {x.shape[-2]}x{x.shape[-1]} is not a multiple of the patch size {p}: "
-                             f"pass STPBackbone(..., resize=({max(p, round(x.shape[-2] / p) * p)}, "
-                             f"{max(p, round(x.shape[-1] / p) * p)})) or resize the camera images")
+            raise InvalidInputError(
+                f"image size {x.shape[-2]}x{x.shape[-1]} is not a multiple of the patch size {p}: "
+                f"pass STPBackbone(..., resize=({max(p, round(x.shape[-2] / p) * p)}, "
+                f"{max(p, round(x.shape[-1] / p) * p)})) or resize the camera images"
+            )
         if self.extractor.model is not self.encoder:  # the encoder was swapped after construction
-            self.extractor = FeatureExtractor(self.encoder, output="feature_map", batch_size=None, out_dtype=None,
-                                              out_device=None, normalised=True)
+            self.extractor = FeatureExtractor(
+                self.encoder, output="feature_map", batch_size=None, out_dtype=None, out_device=None, normalised=True
+            )
         fmap = self.extractor(x)
         if self.pool > 1:
             fmap = F.avg_pool2d(fmap, self.pool, ceil_mode=True, count_include_pad=False)
         return {self.key: fmap}
 
     def extra_repr(self) -> str:
-        return (f"channels={self.num_channels}, patch={self.encoder.patch_size}, pool={self.pool}, "
-                f"resize={self.resize}, renormalise={self.renormalise}")
+        return (
+            f"channels={self.num_channels}, patch={self.encoder.patch_size}, pool={self.pool}, "
+            f"resize={self.resize}, renormalise={self.renormalise}"
+        )
 
 
 def swap_act_backbone(act_model: nn.Module, encoder: STPEncoder, **backbone_kwargs: Any) -> STPBackbone:
@@ -175,12 +193,15 @@ def swap_act_backbone(act_model: nn.Module, encoder: STPEncoder, **backbone_kwar
     """
     old = getattr(act_model, "encoder_img_feat_input_proj", None)
     if not hasattr(act_model, "backbone") or not isinstance(old, nn.Conv2d):
-        raise InvalidInputTypeError("expected an ACT model with .backbone and a 1x1 nn.Conv2d .encoder_img_feat_input_proj "
-                        "(LeRobot's ACT, i.e. policy.model, built with image features)")
+        raise InvalidInputTypeError(
+            "expected an ACT model with .backbone and a 1x1 nn.Conv2d .encoder_img_feat_input_proj "
+            "(LeRobot's ACT, i.e. policy.model, built with image features)"
+        )
     backbone = STPBackbone(encoder, **backbone_kwargs)
     _check_act_cameras(act_model, backbone)
-    proj = nn.Conv2d(backbone.num_channels, old.out_channels, kernel_size=1,
-                     device=old.weight.device, dtype=old.weight.dtype)
+    proj = nn.Conv2d(
+        backbone.num_channels, old.out_channels, kernel_size=1, device=old.weight.device, dtype=old.weight.dtype
+    )
     act_model.backbone = backbone
     act_model.encoder_img_feat_input_proj = proj
     return backbone
@@ -201,4 +222,5 @@ def _check_act_cameras(act_model: nn.Module, backbone: STPBackbone) -> None:
             raise InvalidInputError(
                 f"camera {key!r} is {h}x{w}, not a multiple of the patch size {p}: pass "
                 f"swap_act_backbone(..., resize=({max(p, round(h / p) * p)}, {max(p, round(w / p) * p)})) "
-                "(or use the act_stp policy type, whose config field is `resize`)")
+                "(or use the act_stp policy type, whose config field is `resize`)"
+            )

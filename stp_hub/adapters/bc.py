@@ -31,8 +31,16 @@ class BatchNormMLP(nn.Module):
     by the running averages), whatever the scale of the encoder's output.
     """
 
-    def __init__(self, input_dim: int, output_dim: int, hidden_sizes: Sequence[int] = (256, 256, 256), *,
-                 nonlinearity: str = "relu", dropout: float = 0.0, seed: Optional[int] = None) -> None:
+    def __init__(
+        self,
+        input_dim: int,
+        output_dim: int,
+        hidden_sizes: Sequence[int] = (256, 256, 256),
+        *,
+        nonlinearity: str = "relu",
+        dropout: float = 0.0,
+        seed: Optional[int] = None,
+    ) -> None:
         super().__init__()
         if input_dim < 1 or output_dim < 1:
             raise InvalidInputError(f"input_dim and output_dim must be >= 1, got {input_dim} and {output_dim}")
@@ -113,21 +121,31 @@ def _batches(dataset: Any, batch_size: int, generator: torch.Generator) -> Calla
     if hasattr(dataset, "windows"):
         fetch = dataset.windows
     else:
+
         def fetch(idx: torch.Tensor) -> Any:
             return default_collate([dataset[i] for i in idx.tolist()])
 
     def epoch() -> Iterator[Any]:
         perm = torch.randperm(n, generator=generator)
         for i in range(0, n, batch_size):
-            yield fetch(perm[i:i + batch_size])
+            yield fetch(perm[i : i + batch_size])
 
     return epoch
 
 
-def train_bc(policy: nn.Module, dataset: Any, epochs: int, *, fuse: FuseSpec = "concat", batch_size: int = 256,
-             lr: float = 1e-3, optimizer: Optional[torch.optim.Optimizer] = None,
-             device: Union[str, torch.device, None] = None, seed: Optional[int] = None,
-             progress: bool = True) -> List[float]:
+def train_bc(
+    policy: nn.Module,
+    dataset: Any,
+    epochs: int,
+    *,
+    fuse: FuseSpec = "concat",
+    batch_size: int = 256,
+    lr: float = 1e-3,
+    optimizer: Optional[torch.optim.Optimizer] = None,
+    device: Union[str, torch.device, None] = None,
+    seed: Optional[int] = None,
+    progress: bool = True,
+) -> List[float]:
     """Behaviour cloning on cached features: MSE to the actions, Adam, shuffled batches.
 
     Args:
@@ -161,8 +179,10 @@ def train_bc(policy: nn.Module, dataset: Any, epochs: int, *, fuse: FuseSpec = "
     x0 = fused(feats0, prop0)
     in_dim, out_dim = getattr(policy, "input_dim", None), getattr(policy, "output_dim", None)
     if in_dim is not None and x0.shape[1] != in_dim:
-        raise InvalidInputError(f"the fused features have width {x0.shape[1]} but the policy expects {in_dim}: "
-                         "build the policy with input_dim=<ObservationEncoder>.output_dim")
+        raise InvalidInputError(
+            f"the fused features have width {x0.shape[1]} but the policy expects {in_dim}: "
+            "build the policy with input_dim=<ObservationEncoder>.output_dim"
+        )
     if out_dim is not None and act0.shape[1] != out_dim:
         raise InvalidInputError(f"the dataset's actions have width {act0.shape[1]} but the policy outputs {out_dim}")
     if act0.shape[1] == 0:
@@ -171,7 +191,7 @@ def train_bc(policy: nn.Module, dataset: Any, epochs: int, *, fuse: FuseSpec = "
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = optimizer or torch.optim.Adam(params, lr=lr)
     loss_fn = nn.MSELoss()
-    gen = torch.Generator().manual_seed(seed if seed is not None else torch.initial_seed() % (2 ** 63))
+    gen = torch.Generator().manual_seed(seed if seed is not None else torch.initial_seed() % (2**63))
     batches = _batches(dataset, batch_size, gen)
     history: List[float] = []
     bar = tqdm(range(epochs), desc="behaviour cloning", unit="epoch", disable=not progress)

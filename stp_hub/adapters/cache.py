@@ -72,12 +72,17 @@ def find_episodes(root: PathLike) -> List[Path]:
     root = Path(root).expanduser()
     if not root.is_dir():
         raise MissingFileError(f"no episode folder at {root}")
-    found = [p for p in root.iterdir()
-             if (p.is_file() and p.suffix.lower() in ARRAY_SUFFIXES) or (p.is_dir() and image_files(p))]
+    found = [
+        p
+        for p in root.iterdir()
+        if (p.is_file() and p.suffix.lower() in ARRAY_SUFFIXES) or (p.is_dir() and image_files(p))
+    ]
     if not found:
         if image_files(root):
-            raise InvalidInputError(f"{root} holds image files directly: it looks like one episode, not a folder of "
-                             f"episodes; pass it as a list, e.g. cache.build([{str(root)!r}])")
+            raise InvalidInputError(
+                f"{root} holds image files directly: it looks like one episode, not a folder of "
+                f"episodes; pass it as a list, e.g. cache.build([{str(root)!r}])"
+            )
         raise InvalidInputError(f"no episodes in {root}: expected .npz/.npy files or folders of images")
     return sorted(found, key=lambda p: natural_key(p.name))
 
@@ -94,9 +99,18 @@ def _weights_version(module: nn.Module) -> Tuple:
 
 def input_fingerprint(path: Path, mode: str = "stat") -> Dict[str, Any]:
     """What identifies an episode's input: size + mtime_ns per file, or a content sha256."""
-    files = [path] if path.is_file() else sorted(
-        (p for p in path.iterdir() if p.is_file() and (p.suffix.lower() in IMAGE_SUFFIXES or p.stem in _FOLDER_ARRAYS)),
-        key=lambda p: p.name)
+    files = (
+        [path]
+        if path.is_file()
+        else sorted(
+            (
+                p
+                for p in path.iterdir()
+                if p.is_file() and (p.suffix.lower() in IMAGE_SUFFIXES or p.stem in _FOLDER_ARRAYS)
+            ),
+            key=lambda p: p.name,
+        )
+    )
     h = hashlib.sha256()
     total = 0
     for f in files:
@@ -108,15 +122,24 @@ def input_fingerprint(path: Path, mode: str = "stat") -> Dict[str, Any]:
 
 
 def _describe_key_change(old: Mapping[str, Any], new: Mapping[str, Any]) -> List[str]:
-    names = {"weights": "the encoder weights", "arch": "the architecture", "data_config": "the data config",
-             "dtype": "the encoder dtype", "encoder": "the encoder class", "image_keys": "the image keys", "format_version": "the cache format"}
+    names = {
+        "weights": "the encoder weights",
+        "arch": "the architecture",
+        "data_config": "the data config",
+        "dtype": "the encoder dtype",
+        "encoder": "the encoder class",
+        "image_keys": "the image keys",
+        "format_version": "the cache format",
+    }
     out = []
     for k in sorted(set(old) | set(new)):
         a, b = old.get(k), new.get(k)
         if a == b:
             continue
         if isinstance(a, dict) and isinstance(b, dict):
-            diffs = ", ".join(f"{f}: {a.get(f)!r} -> {b.get(f)!r}" for f in sorted(set(a) | set(b)) if a.get(f) != b.get(f))
+            diffs = ", ".join(
+                f"{f}: {a.get(f)!r} -> {b.get(f)!r}" for f in sorted(set(a) | set(b)) if a.get(f) != b.get(f)
+            )
             out.append(f"{names.get(k, k)} changed ({diffs})")
         else:
             out.append(f"{names.get(k, k)} changed ({a!r} -> {b!r})")
@@ -158,9 +181,18 @@ class FeatureCache:
         progress: show a tqdm bar while building.
     """
 
-    def __init__(self, encoder: nn.Module, cache_dir: PathLike, *, image_keys: Sequence[str] = ("images",),
-                 batch_size: int = 64, on_stale: str = "rebuild", weights_identity: str = "auto",
-                 inputs: str = "stat", progress: bool = True) -> None:
+    def __init__(
+        self,
+        encoder: nn.Module,
+        cache_dir: PathLike,
+        *,
+        image_keys: Sequence[str] = ("images",),
+        batch_size: int = 64,
+        on_stale: str = "rebuild",
+        weights_identity: str = "auto",
+        inputs: str = "stat",
+        progress: bool = True,
+    ) -> None:
         from .observation import ObservationEncoder
 
         if on_stale not in ("rebuild", "error"):
@@ -284,9 +316,11 @@ class FeatureCache:
 
     def _stale_error(self, reasons: List[str]) -> StaleCacheError:
         listed = "\n  - ".join(reasons)
-        return StaleCacheError(f"the feature cache in {self.cache_dir} is stale:\n  - {listed}\n"
-                               "Rebuild it with FeatureCache(..., on_stale='rebuild').build(episodes), "
-                               "or use another cache_dir.")
+        return StaleCacheError(
+            f"the feature cache in {self.cache_dir} is stale:\n  - {listed}\n"
+            "Rebuild it with FeatureCache(..., on_stale='rebuild').build(episodes), "
+            "or use another cache_dir."
+        )
 
     # ------------------------------------------------------------------ building
     def build(self, episodes: Union[PathLike, Iterable[PathLike]], *, progress: Optional[bool] = None) -> BuildReport:
@@ -361,9 +395,17 @@ class FeatureCache:
                 if ep.proprio is not None:
                     tensors["proprio"] = torch.from_numpy(ep.proprio)
                 name = self._entry_file(p)
-                save_safetensors_atomic(tensors, self.cache_dir / name, {
-                    "stp_hub_feature_cache": str(FORMAT_VERSION), "key_hash": khash, "source": str(p),
-                    "input": json.dumps(fp, sort_keys=True), "tensors_sha256": tensors_sha256(tensors)})
+                save_safetensors_atomic(
+                    tensors,
+                    self.cache_dir / name,
+                    {
+                        "stp_hub_feature_cache": str(FORMAT_VERSION),
+                        "key_hash": khash,
+                        "source": str(p),
+                        "input": json.dumps(fp, sort_keys=True),
+                        "tensors_sha256": tensors_sha256(tensors),
+                    },
+                )
                 m["episodes"][str(p)] = {**_entry(name, fp, tensors), "record": file_record(self.cache_dir / name)}
                 report.computed.append(str(p))
                 bar.update(1)
@@ -440,7 +482,7 @@ class FeatureCache:
         result, k = [], 0
         for ep in episodes:
             v = len(ep.images)
-            done = cast(List[torch.Tensor], outs[k:k + v])  # every slot was filled by its group above
+            done = cast(List[torch.Tensor], outs[k : k + v])  # every slot was filled by its group above
             result.append(torch.stack(done, 1).contiguous())
             k += v
         return result
@@ -456,8 +498,9 @@ class FeatureCache:
         if reasons:
             m = self.read_manifest()
             if m is None or not m.get("order"):
-                raise MissingFileError(f"no feature cache in {self.cache_dir}: build it with "
-                                        "FeatureCache(...).build(episodes)")
+                raise MissingFileError(
+                    f"no feature cache in {self.cache_dir}: build it with FeatureCache(...).build(episodes)"
+                )
             if self.on_stale == "error":
                 raise self._stale_error(reasons)
             self.build(m["order"])
@@ -487,9 +530,26 @@ def _entry(name: str, fp: Dict[str, Any], tensors: Mapping[str, Any]) -> Dict[st
     """A manifest entry from an episode file's tensors (or their shapes)."""
     shape = lambda k: tuple(getattr(tensors[k], "shape", tensors[k]))  # noqa: E731
     t, v, d = shape("features")
-    return {"file": name, "input": fp, "length": t, "views": v, "feature_dim": d,
-            "has_actions": "actions" in tensors, "has_proprio": "proprio" in tensors}
+    return {
+        "file": name,
+        "input": fp,
+        "length": t,
+        "views": v,
+        "feature_dim": d,
+        "has_actions": "actions" in tensors,
+        "has_proprio": "proprio" in tensors,
+    }
 
 
-__all__: Sequence[str] = ("FeatureCache", "DemoFeatureDataset", "StaleCacheError", "BuildReport", "Episode",
-                          "find_episodes", "read_episode", "input_fingerprint", "state_dict_sha256", "natural_key")
+__all__: Sequence[str] = (
+    "FeatureCache",
+    "DemoFeatureDataset",
+    "StaleCacheError",
+    "BuildReport",
+    "Episode",
+    "find_episodes",
+    "read_episode",
+    "input_fingerprint",
+    "state_dict_sha256",
+    "natural_key",
+)

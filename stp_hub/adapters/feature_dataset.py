@@ -72,14 +72,20 @@ def _read_entry(cache_dir: Path, entry: Mapping[str, Any], key_hash: Optional[st
             meta = f.metadata() or {}
             tensors = {k: f.get_tensor(k) for k in f.keys()}
     except Exception as e:  # noqa: BLE001 -- safetensors raises its own error types for torn files
-        raise StaleCacheError(f"{path} is not a readable feature file ({type(e).__name__}: {e}); build the cache "
-                              "again (FeatureCache(...).build(episodes) recomputes only this episode)") from None
+        raise StaleCacheError(
+            f"{path} is not a readable feature file ({type(e).__name__}: {e}); build the cache "
+            "again (FeatureCache(...).build(episodes) recomputes only this episode)"
+        ) from None
     if key_hash is not None and meta.get("key_hash") != key_hash:
-        raise StaleCacheError(f"{path} was written for another encoder/data config than its manifest says; "
-                              "delete the cache folder and build it again")
+        raise StaleCacheError(
+            f"{path} was written for another encoder/data config than its manifest says; "
+            "delete the cache folder and build it again"
+        )
     if "tensors_sha256" in meta and meta["tensors_sha256"] != tensors_sha256(tensors):
-        raise StaleCacheError(f"{path} is damaged: its tensors no longer match the hash it recorded; build the "
-                              "cache again (FeatureCache(...).build(episodes) recomputes only this episode)")
+        raise StaleCacheError(
+            f"{path} is damaged: its tensors no longer match the hash it recorded; build the "
+            "cache again (FeatureCache(...).build(episodes) recomputes only this episode)"
+        )
     return tensors
 
 
@@ -107,8 +113,10 @@ class DemoFeatureDataset(Dataset):
             if m is None:
                 raise MissingFileError(f"no feature cache in {cache_dir} (build one with FeatureCache(...).build(...))")
             if not m.get("complete"):
-                raise StaleCacheError(f"the feature cache in {cache_dir} is incomplete (an interrupted build); "
-                                      "run FeatureCache(...).build(...) again to finish it")
+                raise StaleCacheError(
+                    f"the feature cache in {cache_dir} is incomplete (an interrupted build); "
+                    "run FeatureCache(...).build(...) again to finish it"
+                )
             episodes = [_read_entry(cache_dir, m["episodes"][s], m.get("key_hash")) for s in m["order"]]
         if not episodes:
             raise InvalidInputError("the feature cache holds no episodes")
@@ -121,18 +129,18 @@ class DemoFeatureDataset(Dataset):
         has_a = [("actions" in e) for e in episodes]
         has_p = [("proprio" in e) for e in episodes]
         if require_actions and not all(has_a):
-            raise InvalidInputError(f"{has_a.count(False)} episode(s) have no actions; BC needs them: store them in the "
-                             "npz under 'actions' (or as actions.npy inside an image folder)")
+            raise InvalidInputError(
+                f"{has_a.count(False)} episode(s) have no actions; BC needs them: store them in the "
+                "npz under 'actions' (or as actions.npy inside an image folder)"
+            )
         if any(has_p) and not all(has_p):
             raise InvalidInputError("some episodes have proprio and some do not; give every episode proprio or none")
         lengths = [int(e["features"].shape[0]) for e in episodes]
         self.episode_lengths: List[int] = lengths
         self.features = torch.cat([e["features"].float() for e in episodes], 0)  # (N, V, D)
         n = self.features.shape[0]
-        self.actions = (torch.cat([e["actions"].float() for e in episodes], 0) if all(has_a)
-                        else torch.zeros(n, 0))
-        self.proprio = (torch.cat([e["proprio"].float() for e in episodes], 0) if all(has_p)
-                        else torch.zeros(n, 0))
+        self.actions = torch.cat([e["actions"].float() for e in episodes], 0) if all(has_a) else torch.zeros(n, 0)
+        self.proprio = torch.cat([e["proprio"].float() for e in episodes], 0) if all(has_p) else torch.zeros(n, 0)
         starts = torch.tensor([0] + lengths[:-1]).cumsum(0)
         self._start = torch.repeat_interleave(starts, torch.tensor(lengths))  # episode start of every step
         self._offsets = torch.arange(self.frames) - (self.frames - 1)

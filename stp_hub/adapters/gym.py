@@ -37,8 +37,9 @@ try:
     from gymnasium.vector import VectorEnv, VectorObservationWrapper
     from gymnasium.vector.utils import batch_space
 except ImportError as e:  # pragma: no cover - exercised in a subprocess test
-    raise ImportError('stp_hub.adapters.gym needs gymnasium (>= 1.0), an optional dependency: '
-                      'pip install "stp-hub[gym]"') from e
+    raise ImportError(
+        'stp_hub.adapters.gym needs gymnasium (>= 1.0), an optional dependency: pip install "stp-hub[gym]"'
+    ) from e
 
 from .observation import ObservationEncoder
 
@@ -89,25 +90,33 @@ def _image_box_layout(space: Any, name: str) -> bool:
 def _parse_space(space: Any, keys: KeysArg, proprio_key: Optional[str]) -> _Layout:
     if isinstance(space, spaces.Box):
         if keys is not None or proprio_key is not None:
-            raise InvalidInputError(f"the observation space is a single Box {space}: it has no keys; "
-                             "leave keys and proprio_key unset (proprio needs a Dict observation)")
+            raise InvalidInputError(
+                f"the observation space is a single Box {space}: it has no keys; "
+                "leave keys and proprio_key unset (proprio needs a Dict observation)"
+            )
         return _Layout(None, (_image_box_layout(space, "the observation space"),), None, 0)
     if not isinstance(space, spaces.Dict):
-        raise InvalidInputTypeError(f"STPObservation expects a Box image or a Dict observation space, got {type(space).__name__}")
+        raise InvalidInputTypeError(
+            f"STPObservation expects a Box image or a Dict observation space, got {type(space).__name__}"
+        )
     names = list(space.spaces)
     if isinstance(keys, str):
         keys = (keys,)
     if keys is None:
         keys = tuple(k for k in names if k != proprio_key and _is_image_box(space[k]))
         if not keys:
-            raise InvalidInputError(f"no image entries in the Dict observation (keys {names}); pass keys=[...] naming them")
+            raise InvalidInputError(
+                f"no image entries in the Dict observation (keys {names}); pass keys=[...] naming them"
+            )
     keys = tuple(keys)
     for k in keys + ((proprio_key,) if proprio_key is not None else ()):
         if k not in space.spaces:
             raise InvalidInputError(f"observation key {k!r} not found; the Dict observation has {names}")
     if len(set(keys)) != len(keys) or proprio_key in keys:
-        raise InvalidInputError(f"keys must be distinct image entries and proprio_key must not be one of them, "
-                         f"got keys={list(keys)}, proprio_key={proprio_key!r}")
+        raise InvalidInputError(
+            f"keys must be distinct image entries and proprio_key must not be one of them, "
+            f"got keys={list(keys)}, proprio_key={proprio_key!r}"
+        )
     layout = tuple(_image_box_layout(space[k], f"observation[{k!r}]") for k in keys)
     pdim = 0
     if proprio_key is not None:
@@ -118,20 +127,30 @@ def _parse_space(space: Any, keys: KeysArg, proprio_key: Optional[str]) -> _Layo
     return _Layout(keys, layout, proprio_key, pdim)
 
 
-def _obs_encoder(encoder: nn.Module, layout: _Layout, frames: Optional[int], fuse: Optional[str],
-                 prenormalised: bool) -> ObservationEncoder:
+def _obs_encoder(
+    encoder: nn.Module, layout: _Layout, frames: Optional[int], fuse: Optional[str], prenormalised: bool
+) -> ObservationEncoder:
     if isinstance(encoder, ObservationEncoder):
-        for name, want, got in (("views", layout.views, encoder.views),
-                                ("proprio_dim", layout.proprio_dim, encoder.proprio_dim)):
+        for name, want, got in (
+            ("views", layout.views, encoder.views),
+            ("proprio_dim", layout.proprio_dim, encoder.proprio_dim),
+        ):
             if want != got:
                 raise InvalidInputError(f"the ObservationEncoder has {name}={got} but the observations give {want}")
         if frames is not None and frames != encoder.frames or fuse is not None and fuse != encoder.fuse:
-            raise InvalidInputError(f"the ObservationEncoder already fixes frames={encoder.frames}, fuse={encoder.fuse!r}; "
-                             "do not pass other values")
+            raise InvalidInputError(
+                f"the ObservationEncoder already fixes frames={encoder.frames}, fuse={encoder.fuse!r}; "
+                "do not pass other values"
+            )
         return encoder
-    return ObservationEncoder(encoder, views=layout.views, frames=1 if frames is None else frames,
-                              proprio_dim=layout.proprio_dim, fuse="concat" if fuse is None else fuse,
-                              prenormalised=prenormalised)
+    return ObservationEncoder(
+        encoder,
+        views=layout.views,
+        frames=1 if frames is None else frames,
+        proprio_dim=layout.proprio_dim,
+        fuse="concat" if fuse is None else fuse,
+        prenormalised=prenormalised,
+    )
 
 
 def _feature_box(dim: int) -> spaces.Box:
@@ -150,8 +169,9 @@ class _HistoryMixin:
     def frames(self) -> int:
         return self.obs_encoder.frames
 
-    def _encode(self, obs: Any, batched: bool, rows: Optional[np.ndarray] = None
-                ) -> Tuple[torch.Tensor, Optional[np.ndarray]]:
+    def _encode(
+        self, obs: Any, batched: bool, rows: Optional[np.ndarray] = None
+    ) -> Tuple[torch.Tensor, Optional[np.ndarray]]:
         """Features ``(N, V, D)`` of the (selected ``rows`` of the) observation, in one encoder call."""
         imgs = self._layout.images(obs, batched)
         if not batched:
@@ -182,11 +202,21 @@ class STPObservation(_HistoryMixin, gymnasium.ObservationWrapper):
         prenormalised: see :class:`~stp_hub.adapters.ObservationEncoder`.
     """
 
-    def __init__(self, env: gymnasium.Env, encoder: nn.Module, *, keys: KeysArg = None,
-                 proprio_key: Optional[str] = None, frames: Optional[int] = None, fuse: Optional[str] = None,
-                 prenormalised: bool = False) -> None:
+    def __init__(
+        self,
+        env: gymnasium.Env,
+        encoder: nn.Module,
+        *,
+        keys: KeysArg = None,
+        proprio_key: Optional[str] = None,
+        frames: Optional[int] = None,
+        fuse: Optional[str] = None,
+        prenormalised: bool = False,
+    ) -> None:
         if isinstance(env, VectorEnv):
-            raise InvalidInputTypeError("this is a vector environment: wrap it with STPVectorObservation(env, encoder, ...)")
+            raise InvalidInputTypeError(
+                "this is a vector environment: wrap it with STPVectorObservation(env, encoder, ...)"
+            )
         gymnasium.ObservationWrapper.__init__(self, env)
         self._layout = _parse_space(env.observation_space, keys, proprio_key)
         self.obs_encoder = _obs_encoder(encoder, self._layout, frames, fuse, prenormalised)
@@ -213,17 +243,27 @@ class STPVectorObservation(_HistoryMixin, VectorObservationWrapper):
     sub-environment has its own history, restarted when that sub-environment resets.
     """
 
-    def __init__(self, env: VectorEnv, encoder: nn.Module, *, keys: KeysArg = None,
-                 proprio_key: Optional[str] = None, frames: Optional[int] = None, fuse: Optional[str] = None,
-                 prenormalised: bool = False) -> None:
+    def __init__(
+        self,
+        env: VectorEnv,
+        encoder: nn.Module,
+        *,
+        keys: KeysArg = None,
+        proprio_key: Optional[str] = None,
+        frames: Optional[int] = None,
+        fuse: Optional[str] = None,
+        prenormalised: bool = False,
+    ) -> None:
         if not isinstance(env, VectorEnv):
             raise InvalidInputTypeError("this is a single environment: wrap it with STPObservation(env, encoder, ...)")
         if env.metadata.get("autoreset_mode") == gymnasium.vector.AutoresetMode.SAME_STEP:
-            raise InvalidInputError("STPVectorObservation needs a vector env whose autoreset_mode is NEXT_STEP or DISABLED "
-                             "(NEXT_STEP is gymnasium's default), but this one uses SAME_STEP (e.g. gym.make_vec('Meta-World/...') "
-                             "defaults to it): build it with autoreset_mode=gymnasium.vector.AutoresetMode.NEXT_STEP, "
-                             "e.g. gym.make_vec(..., vector_kwargs={'autoreset_mode': AutoresetMode.NEXT_STEP}) or "
-                             "stp_hub.evaluation.make_vector_env([make_env] * n)")
+            raise InvalidInputError(
+                "STPVectorObservation needs a vector env whose autoreset_mode is NEXT_STEP or DISABLED "
+                "(NEXT_STEP is gymnasium's default), but this one uses SAME_STEP (e.g. gym.make_vec('Meta-World/...') "
+                "defaults to it): build it with autoreset_mode=gymnasium.vector.AutoresetMode.NEXT_STEP, "
+                "e.g. gym.make_vec(..., vector_kwargs={'autoreset_mode': AutoresetMode.NEXT_STEP}) or "
+                "stp_hub.evaluation.make_vector_env([make_env] * n)"
+            )
         VectorObservationWrapper.__init__(self, env)
         self._layout = _parse_space(env.single_observation_space, keys, proprio_key)
         self.obs_encoder = _obs_encoder(encoder, self._layout, frames, fuse, prenormalised)

@@ -92,27 +92,44 @@ class ObservationEncoder(nn.Module):
     ``torch.no_grad()``. Unfreeze it (``encoder.unfreeze()``) to fine-tune through this module.
     """
 
-    def __init__(self, encoder: nn.Module, *, views: int = 1, frames: int = 1, proprio_dim: int = 0,
-                 fuse: str = "concat", prenormalised: bool = False) -> None:
+    def __init__(
+        self,
+        encoder: nn.Module,
+        *,
+        views: int = 1,
+        frames: int = 1,
+        proprio_dim: int = 0,
+        fuse: str = "concat",
+        prenormalised: bool = False,
+    ) -> None:
         super().__init__()
         for name, v, lo in (("views", views, 1), ("frames", frames, 1), ("proprio_dim", proprio_dim, 0)):
             if not isinstance(v, (int, np.integer)) or isinstance(v, bool) or v < lo:
                 raise InvalidInputError(f"{name} must be an integer >= {lo}, got {v!r}")
         if not hasattr(encoder, "data_config") or not hasattr(encoder, "embed_dim"):
-            raise InvalidInputTypeError(f"encoder must be an STPEncoder (with data_config and embed_dim), "
-                            f"got {type(encoder).__name__}; load one with stp_hub.load_stp(...)")
+            raise InvalidInputTypeError(
+                f"encoder must be an STPEncoder (with data_config and embed_dim), "
+                f"got {type(encoder).__name__}; load one with stp_hub.load_stp(...)"
+            )
         self.encoder = encoder
         self.views, self.frames, self.proprio_dim = int(views), int(frames), int(proprio_dim)
         self.fuse = check_fuse(fuse)
         self.prenormalised = bool(prenormalised)
         self.feature_dim = int(cast(int, encoder.embed_dim))  # checked above; nn.Module types it Tensor | Module
         #: Width of the output vector: ``views * frames * feature_dim + proprio_dim``.
-        self.output_dim = fused_dim(self.feature_dim, views=self.views, frames=self.frames,
-                                    proprio_dim=self.proprio_dim)
+        self.output_dim = fused_dim(
+            self.feature_dim, views=self.views, frames=self.frames, proprio_dim=self.proprio_dim
+        )
         #: The one image-to-feature path (:class:`~stp_hub.inference.FeatureExtractor`): [CLS] features,
         #: float32, on the encoder's device, all images in one call; autograd when the encoder is unfrozen.
-        self.extractor = FeatureExtractor(encoder, output="cls", batch_size=None, out_dtype=torch.float32,
-                                          out_device=None, normalised=self.prenormalised)
+        self.extractor = FeatureExtractor(
+            encoder,
+            output="cls",
+            batch_size=None,
+            out_dtype=torch.float32,
+            out_device=None,
+            normalised=self.prenormalised,
+        )
 
     # ------------------------------------------------------------------ frozen state
     @property
@@ -131,14 +148,18 @@ class ObservationEncoder(nn.Module):
     # ------------------------------------------------------------------ pieces
     def _check_pixels(self, images: torch.Tensor) -> None:
         if self.prenormalised and not images.is_floating_point():
-            raise InvalidInputError(f"prenormalised=True expects float images normalised with the encoder's "
-                             f"mean/std, got dtype {images.dtype}; pass raw uint8 images with "
-                             "prenormalised=False (the default)")
+            raise InvalidInputError(
+                f"prenormalised=True expects float images normalised with the encoder's "
+                f"mean/std, got dtype {images.dtype}; pass raw uint8 images with "
+                "prenormalised=False (the default)"
+            )
 
     def _hint(self, images: torch.Tensor, error: ValueError) -> ValueError:
         if not self.prenormalised and images.is_floating_point() and "[0, 1]" in str(error):
-            return ValueError(f"{error}. If the images are already normalised with the encoder's data config, "
-                              "build the ObservationEncoder with prenormalised=True")
+            return ValueError(
+                f"{error}. If the images are already normalised with the encoder's data config, "
+                "build the ObservationEncoder with prenormalised=True"
+            )
         return error
 
     def preprocess(self, images: torch.Tensor) -> torch.Tensor:
@@ -169,7 +190,9 @@ class ObservationEncoder(nn.Module):
                 raise
             raise hinted from None
         if feats.ndim != 2 or feats.shape[1] != self.feature_dim:
-            raise InvalidInputError(f"the encoder returned shape {_shape(feats)}, expected (N, {self.feature_dim}) [CLS] features")
+            raise InvalidInputError(
+                f"the encoder returned shape {_shape(feats)}, expected (N, {self.feature_dim}) [CLS] features"
+            )
         return feats.float()
 
     def fuse_features(self, feats: torch.Tensor, proprio: Optional[ArrayLike] = None) -> torch.Tensor:
@@ -181,8 +204,9 @@ class ObservationEncoder(nn.Module):
         feats = _as_tensor(feats, "features")
         want = (self.views, self.frames, self.feature_dim)
         if feats.ndim != 4 or tuple(feats.shape[1:]) != want:
-            raise InvalidInputError(f"expected features of shape (B, V, T, D) = (B, {want[0]}, {want[1]}, {want[2]}), "
-                             f"found {_shape(feats)}")
+            raise InvalidInputError(
+                f"expected features of shape (B, V, T, D) = (B, {want[0]}, {want[1]}, {want[2]}), found {_shape(feats)}"
+            )
         b = feats.shape[0]
         out = fuse_history(feats.float(), self.fuse).reshape(b, -1)
         p = self._check_proprio(proprio, b)
@@ -193,17 +217,27 @@ class ObservationEncoder(nn.Module):
     def _check_proprio(self, proprio: Optional[ArrayLike], batch: int) -> Optional[torch.Tensor]:
         if proprio is None:
             if self.proprio_dim:
-                raise InvalidInputError(f"proprio of shape (B, {self.proprio_dim}) is required (proprio_dim="
-                                 f"{self.proprio_dim}), got None")
+                raise InvalidInputError(
+                    f"proprio of shape (B, {self.proprio_dim}) is required (proprio_dim={self.proprio_dim}), got None"
+                )
             return None
         p = _as_tensor(proprio, "proprio")
         if p.ndim != 2:
-            raise InvalidInputError(f"expected proprio of shape (B, P) = ({batch}, {self.proprio_dim}), found {_shape(p)}")
+            raise InvalidInputError(
+                f"expected proprio of shape (B, P) = ({batch}, {self.proprio_dim}), found {_shape(p)}"
+            )
         if p.shape[1] != self.proprio_dim:
-            fix = (" (this encoder was built with proprio_dim=0: pass proprio=None or build it with "
-                   f"proprio_dim={p.shape[1]})") if self.proprio_dim == 0 else ""
-            raise InvalidInputError(f"expected proprio width P = {self.proprio_dim}, found {p.shape[1]} "
-                             f"(shape {_shape(p)}){fix}")
+            fix = (
+                (
+                    " (this encoder was built with proprio_dim=0: pass proprio=None or build it with "
+                    f"proprio_dim={p.shape[1]})"
+                )
+                if self.proprio_dim == 0
+                else ""
+            )
+            raise InvalidInputError(
+                f"expected proprio width P = {self.proprio_dim}, found {p.shape[1]} (shape {_shape(p)}){fix}"
+            )
         if p.shape[0] != batch:
             raise InvalidInputError(f"batch sizes differ: images/features have B = {batch}, proprio has {p.shape[0]}")
         return p if self.proprio_dim else None
@@ -218,12 +252,18 @@ class ObservationEncoder(nn.Module):
                 hint = " (one view and one frame per sample? use images[:, None, None])"
             elif x.ndim == 5:
                 hint = " (missing the views or frames axis? insert it with images[:, None] or images[:, :, None])"
-            raise InvalidInputError(f"expected images of shape (B, V, T, 3, H, W) = (B, {v}, {t}, 3, H, W), "
-                             f"found {x.ndim}-D shape {_shape(x)}{hint}")
+            raise InvalidInputError(
+                f"expected images of shape (B, V, T, 3, H, W) = (B, {v}, {t}, 3, H, W), "
+                f"found {x.ndim}-D shape {_shape(x)}{hint}"
+            )
         if x.shape[1] != v:
-            raise InvalidInputError(f"expected {v} view(s) in dim 1 (views={v}), found {x.shape[1]} (shape {_shape(x)})")
+            raise InvalidInputError(
+                f"expected {v} view(s) in dim 1 (views={v}), found {x.shape[1]} (shape {_shape(x)})"
+            )
         if x.shape[2] != t:
-            raise InvalidInputError(f"expected {t} frame(s) in dim 2 (frames={t}), found {x.shape[2]} (shape {_shape(x)})")
+            raise InvalidInputError(
+                f"expected {t} frame(s) in dim 2 (frames={t}), found {x.shape[2]} (shape {_shape(x)})"
+            )
         if x.shape[3] != 3:
             hint = " (channels-last? use images.permute(0, 1, 2, 5, 3, 4))" if x.shape[-1] == 3 else ""
             raise InvalidInputError(f"expected 3 channels (RGB) in dim 3, found {x.shape[3]} (shape {_shape(x)}){hint}")
@@ -243,8 +283,10 @@ class ObservationEncoder(nn.Module):
         return self.fuse_features(feats.reshape(b, v, t, -1), proprio)
 
     def extra_repr(self) -> str:
-        return (f"views={self.views}, frames={self.frames}, proprio_dim={self.proprio_dim}, fuse={self.fuse!r}, "
-                f"output_dim={self.output_dim}, frozen={self.encoder_frozen}")
+        return (
+            f"views={self.views}, frames={self.frames}, proprio_dim={self.proprio_dim}, fuse={self.fuse!r}, "
+            f"output_dim={self.output_dim}, frozen={self.encoder_frozen}"
+        )
 
 
 __all__: Sequence[str] = ("ObservationEncoder", "fuse_history", "fused_dim", "FUSE_MODES")

@@ -51,8 +51,10 @@ class VC1Transform:
 
     def __repr__(self) -> str:
         c = self.data_config
-        return (f"VC1Transform(size={c.input_size}, resize={c.resize_mode}, interpolation={c.interpolation}, "
-                f"mean={c.mean}, std={c.std})")
+        return (
+            f"VC1Transform(size={c.input_size}, resize={c.resize_mode}, interpolation={c.interpolation}, "
+            f"mean={c.mean}, std={c.std})"
+        )
 
 
 def load_model(model_name: str = "vit-b16", **load_kwargs: Any) -> Tuple[Any, int, VC1Transform, Dict[str, Any]]:
@@ -69,12 +71,16 @@ def load_model(model_name: str = "vit-b16", **load_kwargs: Any) -> Tuple[Any, in
     variant = variant_for_arch(model.arch)
     arch = model.arch
     source = str(model.source_info.get("source", ""))
-    published = (variant is not None and variant.has_weights
-                 and source.startswith(resolve_source(variant, repo_id=load_kwargs.get("repo_id")).repo_id + "@"))
+    published = (
+        variant is not None
+        and variant.has_weights
+        and source.startswith(resolve_source(variant, repo_id=load_kwargs.get("repo_id")).repo_id + "@")
+    )
     metadata: Dict[str, Any] = {
         "algo": "stp",
-        "model": variant.timm_name if variant and variant.timm_name else
-        f"vit_patch{arch.patch_size}_dim{arch.embed_dim}_depth{arch.depth}",
+        "model": variant.timm_name
+        if variant and variant.timm_name
+        else f"vit_patch{arch.patch_size}_dim{arch.embed_dim}_depth{arch.depth}",
         "data": ["ego4d-egoclip"] if published else [],  # unknown for other weights
         "comment": "frozen STP encoder (CVPR 2025); feature = [CLS] after the final LayerNorm",
         "name": model.model_name,

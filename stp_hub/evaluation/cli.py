@@ -18,20 +18,35 @@ PROG = "stp-eval"
 
 
 def _parser() -> argparse.ArgumentParser:
-    ap = OneLineParser(prog=PROG, description="Evaluate frozen encoders with the paper's BC protocol "
-                                 "(CortexBench) on MuJoCo 3 simulators.")
+    ap = OneLineParser(
+        prog=PROG,
+        description="Evaluate frozen encoders with the paper's BC protocol (CortexBench) on MuJoCo 3 simulators.",
+    )
     sub = ap.add_subparsers(dest="command", required=True)
     r = sub.add_parser("run", help="run (or resume) the protocol for one suite and task")
-    r.add_argument("--suite", required=True, help="metaworld (complete, scripted-expert demos); dmcontrol, adroit, franka-kitchen (demos from files)")
+    r.add_argument(
+        "--suite",
+        required=True,
+        help="metaworld (complete, scripted-expert demos); dmcontrol, adroit, franka-kitchen (demos from files)",
+    )
     r.add_argument("--task", required=True, help="e.g. button-press-topdown-v3")
-    r.add_argument("--model", action="append", required=True, metavar="SRC",
-                   help="anything load_stp accepts, or proprio-only; repeat for several")
+    r.add_argument(
+        "--model",
+        action="append",
+        required=True,
+        metavar="SRC",
+        help="anything load_stp accepts, or proprio-only; repeat for several",
+    )
     r.add_argument("--out", required=True, type=Path, help="run folder (results.json; resumed if it exists)")
     r.add_argument("--demos", type=int, help="number of demos (preset: MetaWorld 25)")
     r.add_argument("--demos-from", type=Path, help="a folder of episodes or a CortexBench demo .pickle")
     r.add_argument("--seeds", type=int, nargs="+", help="base seeds (preset: 100 200 300)")
-    r.add_argument("--bc-seeds", type=int, nargs="+",
-                   help="BC seeds crossed with every base seed (default: paired, each base seed seeds its BC run)")
+    r.add_argument(
+        "--bc-seeds",
+        type=int,
+        nargs="+",
+        help="BC seeds crossed with every base seed (default: paired, each base seed seeds its BC run)",
+    )
     r.add_argument("--episodes", type=int, help="trajectories per base seed (preset: 25)")
     r.add_argument("--epochs", type=int, help="BC epochs (preset: 100)")
     r.add_argument("--eval-every", type=int, help="evaluate every K epochs (preset: 5)")
@@ -71,15 +86,32 @@ def _run(a: argparse.Namespace) -> int:
         _positive(name.replace("_", "-"), getattr(a, name))
     if a.size is not None:
         _positive("size", min(a.size))
-    preset = preset.with_overrides(demos=a.demos, base_seeds=tuple(a.seeds) if a.seeds else None,
-                                   episodes=a.episodes, epochs=a.epochs, eval_every=a.eval_every,
-                                   history=a.history, horizon=a.horizon,
-                                   image_size=tuple(a.size) if a.size else None,
-                                   batch_size=a.batch_size, lr=a.lr)
-    cfg = RunConfig(preset=preset, task=a.task, models=list(dict.fromkeys(a.model)), out=a.out,
-                    camera=a.camera or "", bc_seeds=a.bc_seeds or preset.bc_seeds, num_envs=a.num_envs, device=a.device,
-                    dtype=a.dtype, demos_from=a.demos_from, fast_render=a.fast_render,
-                    progress=not a.no_progress)
+    preset = preset.with_overrides(
+        demos=a.demos,
+        base_seeds=tuple(a.seeds) if a.seeds else None,
+        episodes=a.episodes,
+        epochs=a.epochs,
+        eval_every=a.eval_every,
+        history=a.history,
+        horizon=a.horizon,
+        image_size=tuple(a.size) if a.size else None,
+        batch_size=a.batch_size,
+        lr=a.lr,
+    )
+    cfg = RunConfig(
+        preset=preset,
+        task=a.task,
+        models=list(dict.fromkeys(a.model)),
+        out=a.out,
+        camera=a.camera or "",
+        bc_seeds=a.bc_seeds or preset.bc_seeds,
+        num_envs=a.num_envs,
+        device=a.device,
+        dtype=a.dtype,
+        demos_from=a.demos_from,
+        fast_render=a.fast_render,
+        progress=not a.no_progress,
+    )
     results = run(cfg)
     print(markdown_table([results]))
     print(f"results: {results.path}")
@@ -120,8 +152,14 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     a = _parser().parse_args(args)
     command = {"run": _run, "report": _report, "presets": _presets}[a.command]
     # every failure is one line (stp_hub.cli.run_main): STPHubErrors exit 2, other errors 1
-    return run_main(PROG, command, a, interrupted="interrupted; run the same command again to resume",
-                    handled=(STPHubError, FileNotFoundError), handled_code=2)
+    return run_main(
+        PROG,
+        command,
+        a,
+        interrupted="interrupted; run the same command again to resume",
+        handled=(STPHubError, FileNotFoundError),
+        handled_code=2,
+    )
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -23,13 +23,20 @@ from .errors import EvaluationError
 PathLike = Union[str, Path]
 
 #: The only globals a demo pickle may reference: what numpy needs to rebuild arrays and scalars.
-SAFE_GLOBALS = frozenset({
-    ("numpy.core.multiarray", "_reconstruct"), ("numpy._core.multiarray", "_reconstruct"),
-    ("numpy.core.multiarray", "scalar"), ("numpy._core.multiarray", "scalar"),
-    ("numpy", "ndarray"), ("numpy", "dtype"),
-    ("numpy.core.numeric", "_frombuffer"), ("numpy._core.numeric", "_frombuffer"),
-    ("collections", "OrderedDict"), ("builtins", "slice"),
-})
+SAFE_GLOBALS = frozenset(
+    {
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy._core.multiarray", "scalar"),
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.numeric", "_frombuffer"),
+        ("numpy._core.numeric", "_frombuffer"),
+        ("collections", "OrderedDict"),
+        ("builtins", "slice"),
+    }
+)
 #: Where CortexBench keeps the proprioception, per suite (``env_infos`` key, else a state slice).
 PROPRIO_KEYS = ("gripper_proprio", "proprio")
 
@@ -38,8 +45,10 @@ class _SafeUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str) -> Any:
         if (module, name) in SAFE_GLOBALS:
             return super().find_class(module, name)
-        raise EvaluationError(f"the demo pickle references {module}.{name}, which a demo file never needs; "
-                              "refusing to unpickle it (only numpy arrays and plain containers are allowed)")
+        raise EvaluationError(
+            f"the demo pickle references {module}.{name}, which a demo file never needs; "
+            "refusing to unpickle it (only numpy arrays and plain containers are allowed)"
+        )
 
 
 def read_demo_pickle(path: PathLike) -> List[Dict[str, Any]]:
@@ -66,8 +75,9 @@ def path_to_episode(path: Dict[str, Any], where: str, proprio: Optional[slice] =
     """One mjrl path dict as an :class:`~stp_hub.io.episodes.Episode`."""
     for k in ("images", "actions"):
         if k not in path:
-            raise EvaluationError(f"{where}: the path has no {k!r} (keys {sorted(path)}); CortexBench demos "
-                                  "carry rendered images")
+            raise EvaluationError(
+                f"{where}: the path has no {k!r} (keys {sorted(path)}); CortexBench demos carry rendered images"
+            )
     images = np.asarray(path["images"])
     infos = path.get("env_infos") or {}
     prop = next((np.asarray(infos[k], np.float32) for k in PROPRIO_KEYS if k in infos), None)
@@ -75,12 +85,19 @@ def path_to_episode(path: Dict[str, Any], where: str, proprio: Optional[slice] =
         prop = np.asarray(path["observations"], np.float32)[:, proprio]
     success = np.asarray(infos["success"], bool).reshape(-1) if "success" in infos else None
     rewards = np.asarray(path["rewards"], np.float32).reshape(-1) if "rewards" in path else None
-    return Episode(images=[images], actions=np.asarray(path["actions"], np.float32), proprio=prop,
-                   rewards=rewards, success=success, meta={"source": where})
+    return Episode(
+        images=[images],
+        actions=np.asarray(path["actions"], np.float32),
+        proprio=prop,
+        rewards=rewards,
+        success=success,
+        meta={"source": where},
+    )
 
 
-def load_demos(source: PathLike, out_dir: PathLike, *, limit: Optional[int] = None,
-               proprio: Optional[slice] = None) -> List[Path]:
+def load_demos(
+    source: PathLike, out_dir: PathLike, *, limit: Optional[int] = None, proprio: Optional[slice] = None
+) -> List[Path]:
     """Episode files for ``source``: a folder of episodes (used as is) or a demo pickle (converted once).
 
     A pickle's paths become ``out_dir/episode_NNNN.npz`` (written atomically; existing ones

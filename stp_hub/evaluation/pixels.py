@@ -77,8 +77,10 @@ class MujocoCamera:
     def check(self, env: gymnasium.Env) -> None:
         model = _sim(env).model
         if isinstance(self.camera, str) and self.camera not in camera_names(model):
-            raise EvaluationError(f"camera {self.camera!r} is not in this model; it has {list(camera_names(model))} "
-                                  "(pass --camera NAME with one of them)")
+            raise EvaluationError(
+                f"camera {self.camera!r} is not in this model; it has {list(camera_names(model))} "
+                "(pass --camera NAME with one of them)"
+            )
 
     def __call__(self, env: gymnasium.Env) -> np.ndarray:
         import mujoco
@@ -118,10 +120,20 @@ class PixelObservation(gymnasium.Wrapper):
             the images differ from the default ones, so demos and rollouts must agree).
     """
 
-    def __init__(self, env: gymnasium.Env, *, camera: Union[str, int, None] = None, size: Tuple[int, int] = (224, 224),
-                 flip: str = "auto", proprio: ProprioSpec = None, render: Optional[RenderFn] = None,
-                 image: bool = True, fast: bool = False, image_key: str = "image",
-                 proprio_key: str = "proprio") -> None:
+    def __init__(
+        self,
+        env: gymnasium.Env,
+        *,
+        camera: Union[str, int, None] = None,
+        size: Tuple[int, int] = (224, 224),
+        flip: str = "auto",
+        proprio: ProprioSpec = None,
+        render: Optional[RenderFn] = None,
+        image: bool = True,
+        fast: bool = False,
+        image_key: str = "image",
+        proprio_key: str = "proprio",
+    ) -> None:
         super().__init__(env)
         if flip not in FLIPS:
             raise EvaluationError(f"flip must be one of {FLIPS}, got {flip!r}")
@@ -176,8 +188,9 @@ class PixelObservation(gymnasium.Wrapper):
             else:
                 self._flip = "none"
         if img.shape != (self.size[0], self.size[1], 3) or img.dtype != np.uint8:
-            raise EvaluationError(f"the renderer returned {img.shape} {img.dtype}, expected "
-                                  f"({self.size[0]}, {self.size[1]}, 3) uint8")
+            raise EvaluationError(
+                f"the renderer returned {img.shape} {img.dtype}, expected ({self.size[0]}, {self.size[1]}, 3) uint8"
+            )
         return apply_flip(img, self._flip)
 
     def _observe(self, state: Any, info: Dict[str, Any]) -> Dict[str, np.ndarray]:

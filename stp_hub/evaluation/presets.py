@@ -87,78 +87,186 @@ PRESETS: Dict[str, Preset] = {
     "metaworld": Preset(
         suite="metaworld",
         tasks=("assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3"),
-        paper_tasks=("assembly-v2-goal-observable", "bin-picking-v2-goal-observable",
-                     "button-press-topdown-v2-goal-observable", "drawer-open-v2-goal-observable",
-                     "hammer-v2-goal-observable"),
-        demos=25, cameras=("top_cap2",), image_size=(256, 256), proprio=(0, 4), history=3, fuse="flare",
-        base_seeds=(100, 200, 300), episodes=25, epochs=100, eval_every=5, batch_size=256, lr=1e-3,
-        horizon=500, metric="success", success_rule="final", demo_source="expert", package="metaworld",
-        notes=_MW_NOTES),
+        paper_tasks=(
+            "assembly-v2-goal-observable",
+            "bin-picking-v2-goal-observable",
+            "button-press-topdown-v2-goal-observable",
+            "drawer-open-v2-goal-observable",
+            "hammer-v2-goal-observable",
+        ),
+        demos=25,
+        cameras=("top_cap2",),
+        image_size=(256, 256),
+        proprio=(0, 4),
+        history=3,
+        fuse="flare",
+        base_seeds=(100, 200, 300),
+        episodes=25,
+        epochs=100,
+        eval_every=5,
+        batch_size=256,
+        lr=1e-3,
+        horizon=500,
+        metric="success",
+        success_rule="final",
+        demo_source="expert",
+        package="metaworld",
+        notes=_MW_NOTES,
+    ),
     "dmcontrol": Preset(
         suite="dmcontrol",
         tasks=("walker-stand", "walker-walk", "reacher-easy", "cheetah-run", "finger-spin"),
-        paper_tasks=("dmc_walker_stand-v1", "dmc_walker_walk-v1", "dmc_reacher_easy-v1", "dmc_cheetah_run-v1",
-                     "dmc_finger_spin-v1"),
-        demos=100, cameras=("0",), image_size=(256, 256), proprio=None, history=3, fuse="flare",
-        base_seeds=(100, 200, 300), episodes=25, epochs=100, eval_every=5, batch_size=256, lr=1e-3,
-        horizon=1000, metric="return/10", success_rule="final", demo_source="files", package="dm_control",
-        extra="dmc", status="env + eval loop; demos from files (no scripted experts)",
-        notes=("No scripted experts: demos come from files (CortexBench's dmc-expert pickles or this project's "
-               "episodes) via --demos-from.",
-               "CortexBench reaches DMC through dmc2gym; here dm_control's suite is adapted directly (one "
-               "control step per action, 1000 steps, camera id 0). dmc2gym's frame skip in CortexBench's "
-               "registration was not verified.",
-               "Score: the mean return over trajectories divided by 1000 in results.json (x100 in tables: "
-               "the paper's return / 10).")),
+        paper_tasks=(
+            "dmc_walker_stand-v1",
+            "dmc_walker_walk-v1",
+            "dmc_reacher_easy-v1",
+            "dmc_cheetah_run-v1",
+            "dmc_finger_spin-v1",
+        ),
+        demos=100,
+        cameras=("0",),
+        image_size=(256, 256),
+        proprio=None,
+        history=3,
+        fuse="flare",
+        base_seeds=(100, 200, 300),
+        episodes=25,
+        epochs=100,
+        eval_every=5,
+        batch_size=256,
+        lr=1e-3,
+        horizon=1000,
+        metric="return/10",
+        success_rule="final",
+        demo_source="files",
+        package="dm_control",
+        extra="dmc",
+        status="env + eval loop; demos from files (no scripted experts)",
+        notes=(
+            "No scripted experts: demos come from files (CortexBench's dmc-expert pickles or this project's "
+            "episodes) via --demos-from.",
+            "CortexBench reaches DMC through dmc2gym; here dm_control's suite is adapted directly (one "
+            "control step per action, 1000 steps, camera id 0). dmc2gym's frame skip in CortexBench's "
+            "registration was not verified.",
+            "Score: the mean return over trajectories divided by 1000 in results.json (x100 in tables: "
+            "the paper's return / 10).",
+        ),
+    ),
     "adroit": Preset(
         suite="adroit",
         tasks=("AdroitHandPen-v1", "AdroitHandRelocate-v1"),
         paper_tasks=("pen-v0", "relocate-v0"),
-        demos=100, cameras=("vil_camera",), image_size=(256, 256), proprio=(0, 24), history=1, fuse="flare",
-        base_seeds=(100, 200, 300), episodes=25, epochs=100, eval_every=5, batch_size=256, lr=1e-3,
-        horizon=100, metric="success", success_rule="any", demo_source="files", package="gymnasium_robotics",
-        extra="robotics", status="env + eval loop; demos from files (no scripted experts)",
+        demos=100,
+        cameras=("vil_camera",),
+        image_size=(256, 256),
+        proprio=(0, 24),
+        history=1,
+        fuse="flare",
+        base_seeds=(100, 200, 300),
+        episodes=25,
+        epochs=100,
+        eval_every=5,
+        batch_size=256,
+        lr=1e-3,
+        horizon=100,
+        metric="success",
+        success_rule="any",
+        demo_source="files",
+        package="gymnasium_robotics",
+        extra="robotics",
+        status="env + eval loop; demos from files (no scripted experts)",
         per_task={"AdroitHandRelocate-v1": {"proprio": (0, 30), "horizon": 200}},
-        notes=("History 1 as in the paper's table (CortexBench's Adroit config has history_window 3).",
-               "Proprio: pen uses state[:24], relocate state[:30] (CortexBench get_proprioception); horizons "
-               "100 (pen) and 200 (relocate) as mj_envs' v0 tasks.",
-               "gymnasium-robotics' v1 hands replace mj_envs' v0 ones (same hands, MuJoCo 3); vil_camera is in "
-               "their models.",
-               "Success: info['success'] at any step (CortexBench's evaluate_success asks for the goal held for "
-               "more than 20-25 steps; not reproduced).",
-               "No scripted experts: demos from files (--demos-from); CortexBench's v0 pickles were rendered by "
-               "mujoco-py and their state layout is v0's.")),
+        notes=(
+            "History 1 as in the paper's table (CortexBench's Adroit config has history_window 3).",
+            "Proprio: pen uses state[:24], relocate state[:30] (CortexBench get_proprioception); horizons "
+            "100 (pen) and 200 (relocate) as mj_envs' v0 tasks.",
+            "gymnasium-robotics' v1 hands replace mj_envs' v0 ones (same hands, MuJoCo 3); vil_camera is in "
+            "their models.",
+            "Success: info['success'] at any step (CortexBench's evaluate_success asks for the goal held for "
+            "more than 20-25 steps; not reproduced).",
+            "No scripted experts: demos from files (--demos-from); CortexBench's v0 pickles were rendered by "
+            "mujoco-py and their state layout is v0's.",
+        ),
+    ),
     "franka-kitchen": Preset(
         suite="franka-kitchen",
         tasks=("microwave", "slide cabinet", "hinge cabinet", "bottom burner", "light switch"),
-        paper_tasks=("kitchen_micro_open-v3", "kitchen_sdoor_open-v3", "kitchen_ldoor_open-v3",
-                     "kitchen_knob1_on-v3", "kitchen_light_on-v3"),
-        demos=25, cameras=("left_cap", "right_cap"), image_size=(224, 224), proprio=(0, 9), history=1,
-        fuse="flare", base_seeds=(123, 124, 125), episodes=50, epochs=480, eval_every=20, batch_size=32, lr=1e-3,
-        horizon=50, metric="success", success_rule="any", demo_source="files", package="gymnasium_robotics",
-        extra="robotics", status="env + eval loop; demos from files (no scripted experts)",
-        notes=("R3M's Franka-Kitchen (MuJoCo 2.1, d4rl kitchen) is replaced by gymnasium-robotics' FrankaKitchen-v1 "
-               "with one task in tasks_to_complete (R3M kitchen_micro_open, sdoor_open, ldoor_open, knob1_on, "
-               "light_on -> microwave, slide cabinet, hinge cabinet, bottom burner, light switch).",
-               "Cameras: FrankaKitchen-v1 has left_cap and right_cap (R3M's model had left_cap2/right_cap2); "
-               "proprio: the 9 robot joint positions.",
-               "The paper averages over the two cameras: run each with --camera into its own --out and compare "
-               "with stp-eval report.",
-               "Success: the task in info['episode_task_completions'] at any step.")),
+        paper_tasks=(
+            "kitchen_micro_open-v3",
+            "kitchen_sdoor_open-v3",
+            "kitchen_ldoor_open-v3",
+            "kitchen_knob1_on-v3",
+            "kitchen_light_on-v3",
+        ),
+        demos=25,
+        cameras=("left_cap", "right_cap"),
+        image_size=(224, 224),
+        proprio=(0, 9),
+        history=1,
+        fuse="flare",
+        base_seeds=(123, 124, 125),
+        episodes=50,
+        epochs=480,
+        eval_every=20,
+        batch_size=32,
+        lr=1e-3,
+        horizon=50,
+        metric="success",
+        success_rule="any",
+        demo_source="files",
+        package="gymnasium_robotics",
+        extra="robotics",
+        status="env + eval loop; demos from files (no scripted experts)",
+        notes=(
+            "R3M's Franka-Kitchen (MuJoCo 2.1, d4rl kitchen) is replaced by gymnasium-robotics' FrankaKitchen-v1 "
+            "with one task in tasks_to_complete (R3M kitchen_micro_open, sdoor_open, ldoor_open, knob1_on, "
+            "light_on -> microwave, slide cabinet, hinge cabinet, bottom burner, light switch).",
+            "Cameras: FrankaKitchen-v1 has left_cap and right_cap (R3M's model had left_cap2/right_cap2); "
+            "proprio: the 9 robot joint positions.",
+            "The paper averages over the two cameras: run each with --camera into its own --out and compare "
+            "with stp-eval report.",
+            "Success: the task in info['episode_task_completions'] at any step.",
+        ),
+    ),
     "trifinger": Preset(
         suite="trifinger",
-        tasks=("reach_cube", "move_cube"), paper_tasks=("reach_cube", "move_cube"),
-        demos=100, cameras=("default",), image_size=(270, 270), proprio=(0, 9), history=1, fuse="flare",
-        base_seeds=(10,), episodes=25, epochs=100, eval_every=5, batch_size=32, lr=1e-4, horizon=750,
-        metric="success", success_rule="final", demo_source="files", package="trifinger_simulation",
-        extra="", status="not supported (no installable simulator on this stack)",
-        notes=("trifinger_simulation (PyBullet) is not offered for this stack; the preset records the paper's "
-               "numbers only.",)),
+        tasks=("reach_cube", "move_cube"),
+        paper_tasks=("reach_cube", "move_cube"),
+        demos=100,
+        cameras=("default",),
+        image_size=(270, 270),
+        proprio=(0, 9),
+        history=1,
+        fuse="flare",
+        base_seeds=(10,),
+        episodes=25,
+        epochs=100,
+        eval_every=5,
+        batch_size=32,
+        lr=1e-4,
+        horizon=750,
+        metric="success",
+        success_rule="final",
+        demo_source="files",
+        package="trifinger_simulation",
+        extra="",
+        status="not supported (no installable simulator on this stack)",
+        notes=(
+            "trifinger_simulation (PyBullet) is not offered for this stack; the preset records the paper's "
+            "numbers only.",
+        ),
+    ),
 }
 
 #: Aliases a user may type.
-SUITE_ALIASES = {"mw": "metaworld", "meta-world": "metaworld", "dmc": "dmcontrol", "dm_control": "dmcontrol",
-                 "kitchen": "franka-kitchen", "frankakitchen": "franka-kitchen"}
+SUITE_ALIASES = {
+    "mw": "metaworld",
+    "meta-world": "metaworld",
+    "dmc": "dmcontrol",
+    "dm_control": "dmcontrol",
+    "kitchen": "franka-kitchen",
+    "frankakitchen": "franka-kitchen",
+}
 
 #: What the paper reports for its published encoders (Tab. "single-task simulation"), per suite:
 #: what the published weights should approach under the paper's setup. Not measured here.

@@ -25,9 +25,29 @@ from .runtime import check_rendering, prepare_rendering
 
 PROPRIO_ONLY = "proprio-only"
 #: Config fields that decide the numbers: a run folder holds one protocol.
-PROTOCOL_FIELDS = ("suite", "task", "demos", "camera", "image_size", "proprio", "history", "fuse", "episodes",
-                   "epochs", "eval_every", "batch_size", "lr", "horizon", "metric", "success_rule", "demo_seed",
-                   "hidden_sizes", "num_envs", "fast_render", "demos_from")
+PROTOCOL_FIELDS = (
+    "suite",
+    "task",
+    "demos",
+    "camera",
+    "image_size",
+    "proprio",
+    "history",
+    "fuse",
+    "episodes",
+    "epochs",
+    "eval_every",
+    "batch_size",
+    "lr",
+    "horizon",
+    "metric",
+    "success_rule",
+    "demo_seed",
+    "hidden_sizes",
+    "num_envs",
+    "fast_render",
+    "demos_from",
+)
 
 
 @dataclass
@@ -50,13 +70,29 @@ class RunConfig:
 
     def protocol(self) -> Dict[str, Any]:
         p = self.preset
-        return {"suite": p.suite, "task": self.task, "demos": p.demos, "camera": self.camera or p.cameras[0],
-                "image_size": list(p.image_size), "proprio": list(p.proprio) if p.proprio else None,
-                "history": p.history, "fuse": p.fuse, "episodes": p.episodes, "epochs": p.epochs,
-                "eval_every": p.eval_every, "batch_size": p.batch_size, "lr": p.lr, "horizon": p.horizon,
-                "metric": p.metric, "success_rule": p.success_rule, "demo_seed": p.demo_seed,
-                "hidden_sizes": list(p.hidden_sizes), "num_envs": self.num_envs, "fast_render": self.fast_render,
-                "demos_from": str(self.demos_from) if self.demos_from else None}
+        return {
+            "suite": p.suite,
+            "task": self.task,
+            "demos": p.demos,
+            "camera": self.camera or p.cameras[0],
+            "image_size": list(p.image_size),
+            "proprio": list(p.proprio) if p.proprio else None,
+            "history": p.history,
+            "fuse": p.fuse,
+            "episodes": p.episodes,
+            "epochs": p.epochs,
+            "eval_every": p.eval_every,
+            "batch_size": p.batch_size,
+            "lr": p.lr,
+            "horizon": p.horizon,
+            "metric": p.metric,
+            "success_rule": p.success_rule,
+            "demo_seed": p.demo_seed,
+            "hidden_sizes": list(p.hidden_sizes),
+            "num_envs": self.num_envs,
+            "fast_render": self.fast_render,
+            "demos_from": str(self.demos_from) if self.demos_from else None,
+        }
 
     def plan(self) -> List[Tuple[int, List[int]]]:
         """``(bc_seed, base_seeds)`` of each BC run: paired (the paper) or every BC seed x every base seed."""
@@ -91,8 +127,9 @@ def suite_module(suite: str) -> Tuple[Any, Any]:
     try:
         importlib.import_module(p.package)
     except ImportError:
-        raise SuiteUnavailableError(f"the {p.suite} suite needs the {p.package} package: "
-                                    f"pip install \"stp-hub[{p.extra}]\"") from None
+        raise SuiteUnavailableError(
+            f'the {p.suite} suite needs the {p.package} package: pip install "stp-hub[{p.extra}]"'
+        ) from None
     if p.suite == "metaworld":
         from .suites import metaworld
 
@@ -116,8 +153,9 @@ def _check_task(cfg: RunConfig) -> None:
         if cfg.task not in known:
             close = [t for t in known if cfg.task.replace("-v2", "").split("-goal")[0].removesuffix("-v3") in t]
             hint = f" (did you mean {close[0]!r}?)" if close else ""
-            raise EvaluationError(f"unknown MetaWorld task {cfg.task!r}{hint}; the paper's five are "
-                                  f"{', '.join(cfg.preset.tasks)}")
+            raise EvaluationError(
+                f"unknown MetaWorld task {cfg.task!r}{hint}; the paper's five are {', '.join(cfg.preset.tasks)}"
+            )
     elif suite in ("adroit", "franka-kitchen"):
         from .suites import robotics
 
@@ -134,8 +172,15 @@ def _env_factory(cfg: RunConfig, image: bool) -> Any:
     proprio = slice(*p.proprio) if p.proprio else None
 
     def make() -> Any:
-        env = make_env(cfg.task, camera=cfg.camera or p.cameras[0], size=tuple(p.image_size), horizon=p.horizon,
-                           proprio=proprio, image=image, fast_render=cfg.fast_render)
+        env = make_env(
+            cfg.task,
+            camera=cfg.camera or p.cameras[0],
+            size=tuple(p.image_size),
+            horizon=p.horizon,
+            proprio=proprio,
+            image=image,
+            fast_render=cfg.fast_render,
+        )
         return env
 
     return make
@@ -150,14 +195,20 @@ def demo_paths(cfg: RunConfig) -> List[Path]:
     if cfg.demos_from is not None:
         from .demo_files import load_demos
 
-        paths = load_demos(cfg.demos_from, cfg.out / "demos" / p.suite / cfg.task / "imported", limit=p.demos,
-                           proprio=slice(*p.proprio) if p.proprio else None)
+        paths = load_demos(
+            cfg.demos_from,
+            cfg.out / "demos" / p.suite / cfg.task / "imported",
+            limit=p.demos,
+            proprio=slice(*p.proprio) if p.proprio else None,
+        )
         if len(paths) < p.demos:
             tqdm.write(f"stp-eval: {len(paths)} demos in {cfg.demos_from} (the preset asks for {p.demos})")
         return paths
     if p.demo_source != "expert" or suite_module(p.suite)[1] is None:
-        raise EvaluationError(f"{p.suite} has no scripted experts: give demos with --demos-from PATH "
-                              "(a folder of episodes or a CortexBench .pickle)")
+        raise EvaluationError(
+            f"{p.suite} has no scripted experts: give demos with --demos-from PATH "
+            "(a folder of episodes or a CortexBench .pickle)"
+        )
     _, expert = suite_module(p.suite)
     from .record import record_episodes
 
@@ -166,16 +217,30 @@ def demo_paths(cfg: RunConfig) -> List[Path]:
     folder = cfg.out / "demos" / p.suite / cfg.task / f"{cam}-{h}x{w}-T{p.horizon}{'-fast' if cfg.fast_render else ''}"
     env = _env_factory(cfg, image=True)()
     try:
-        report = record_episodes(env, expert(cfg.task), p.demos, folder,
-                                 seeds=[p.demo_seed + i for i in range(p.demos)],
-                                 meta={"suite": p.suite, "task": cfg.task, "camera": cam, "size": [h, w],
-                                       "horizon": p.horizon, "fast_render": cfg.fast_render, "policy": "expert"},
-                                 progress=cfg.progress)
+        report = record_episodes(
+            env,
+            expert(cfg.task),
+            p.demos,
+            folder,
+            seeds=[p.demo_seed + i for i in range(p.demos)],
+            meta={
+                "suite": p.suite,
+                "task": cfg.task,
+                "camera": cam,
+                "size": [h, w],
+                "horizon": p.horizon,
+                "fast_render": cfg.fast_render,
+                "policy": "expert",
+            },
+            progress=cfg.progress,
+        )
     finally:
         env.close()
     if report.success_rate < 0.9:
-        tqdm.write(f"stp-eval: warning: the scripted expert solved {report.success_rate:.0%} of the "
-                   f"{cfg.task} demos (horizon {p.horizon})")
+        tqdm.write(
+            f"stp-eval: warning: the scripted expert solved {report.success_rate:.0%} of the "
+            f"{cfg.task} demos (horizon {p.horizon})"
+        )
     return report.paths
 
 
@@ -267,22 +332,50 @@ def _bc_run(cfg: RunConfig, m: _Model, venv: Any, bc_seed: int, base_seeds: Sequ
     t0, done = time.time(), 0
     bar = tqdm(epochs, desc=f"{m.name} bc{bc_seed}", unit="eval", disable=not cfg.progress)
     for stop in bar:
-        losses += train_bc(policy, m.dataset, stop - done, fuse=m.fuse, batch_size=p.batch_size, optimizer=opt,
-                           seed=bc_seed * 100_003 + stop, progress=False)
+        losses += train_bc(
+            policy,
+            m.dataset,
+            stop - done,
+            fuse=m.fuse,
+            batch_size=p.batch_size,
+            optimizer=opt,
+            seed=bc_seed * 100_003 + stop,
+            progress=False,
+        )
         done = stop
         for b in base_seeds:
-            r = evaluate(venv, policy.act, [b + i for i in range(p.episodes)], rule=p.success_rule,
-                         progress=cfg.progress, desc=f"epoch {stop} seed {b}")
+            r = evaluate(
+                venv,
+                policy.act,
+                [b + i for i in range(p.episodes)],
+                rule=p.success_rule,
+                progress=cfg.progress,
+                desc=f"epoch {stop} seed {b}",
+            )
             score = r.mean_return / 1000.0 if p.metric == "return/10" else r.success_rate
             curves[b].append(score)
             returns[b].append(r.mean_return)
-        bar.set_postfix(success=f"{np.mean([c[-1] for c in curves.values()]):.2f}", loss=f"{losses[-1]:.3g}",
-                        refresh=False)
+        bar.set_postfix(
+            success=f"{np.mean([c[-1] for c in curves.values()]):.2f}", loss=f"{losses[-1]:.3g}", refresh=False
+        )
     bar.close()
-    return [{"suite": p.suite, "task": cfg.task, "model": m.name, "bc_seed": bc_seed, "base_seed": b,
-             "epochs": epochs, "success": curves[b], "max_success": max(curves[b]), "mean_return": returns[b],
-             "final_loss": losses[-1], "seconds": round(time.time() - t0, 1), "run_id": cfg.run_id}
-            for b in base_seeds]
+    return [
+        {
+            "suite": p.suite,
+            "task": cfg.task,
+            "model": m.name,
+            "bc_seed": bc_seed,
+            "base_seed": b,
+            "epochs": epochs,
+            "success": curves[b],
+            "max_success": max(curves[b]),
+            "mean_return": returns[b],
+            "final_loss": losses[-1],
+            "seconds": round(time.time() - t0, 1),
+            "run_id": cfg.run_id,
+        }
+        for b in base_seeds
+    ]
 
 
 def run(cfg: RunConfig) -> Results:
@@ -299,13 +392,18 @@ def run(cfg: RunConfig) -> Results:
     protocol = cfg.protocol()
     if results.cells and results.config.get("protocol") not in (None, protocol):
         old = results.config["protocol"]
-        diff = ", ".join(f"{k}: {old.get(k)!r} -> {protocol.get(k)!r}" for k in PROTOCOL_FIELDS
-                         if old.get(k) != protocol.get(k))
+        diff = ", ".join(
+            f"{k}: {old.get(k)!r} -> {protocol.get(k)!r}" for k in PROTOCOL_FIELDS if old.get(k) != protocol.get(k)
+        )
         raise EvaluationError(f"{cfg.out} holds results of another protocol ({diff}); use another --out")
     results.config = {"protocol": protocol, "preset_notes": list(cfg.preset.notes)}
     results.save()
-    todo = [(model, b, seeds) for model in cfg.models for b, seeds in cfg.plan()
-            if not all(results.has(cell_key(cfg.preset.suite, cfg.task, model, b, s)) for s in seeds)]
+    todo = [
+        (model, b, seeds)
+        for model in cfg.models
+        for b, seeds in cfg.plan()
+        if not all(results.has(cell_key(cfg.preset.suite, cfg.task, model, b, s)) for s in seeds)
+    ]
     if todo:
         demos = demo_paths(cfg)
         from .rollout import make_vector_env

@@ -71,9 +71,18 @@ def _reusable(path: Path, meta: Mapping[str, Any]) -> Optional[bool]:
     return bool(ep.success[-1]) if ep.success is not None and len(ep.success) else False
 
 
-def record_episodes(env: Any, policy: Policy, n: int, out_dir: PathLike, *, seeds: Optional[Sequence[int]] = None,
-                    meta: Optional[Mapping[str, Any]] = None, image_key: str = "image",
-                    proprio_key: str = "proprio", progress: bool = True) -> RecordReport:
+def record_episodes(
+    env: Any,
+    policy: Policy,
+    n: int,
+    out_dir: PathLike,
+    *,
+    seeds: Optional[Sequence[int]] = None,
+    meta: Optional[Mapping[str, Any]] = None,
+    image_key: str = "image",
+    proprio_key: str = "proprio",
+    progress: bool = True,
+) -> RecordReport:
     """Roll out ``policy(obs, info) -> action`` for ``n`` episodes and write them to ``out_dir``.
 
     ``seeds[i]`` seeds episode ``i``'s reset (default: ``i``). ``meta`` is stored in every
@@ -131,9 +140,13 @@ def _rollout(env: Any, policy: Policy, seed: int, image_key: str, proprio_key: s
         success.append(bool(s))
         if terminated or truncated:
             break
-    return Episode(images=[np.stack(images)], actions=np.stack(actions),
-                   proprio=np.stack(proprio).astype(np.float32) if proprio else None,
-                   rewards=np.asarray(rewards, np.float32), success=np.asarray(success, bool))
+    return Episode(
+        images=[np.stack(images)],
+        actions=np.stack(actions),
+        proprio=np.stack(proprio).astype(np.float32) if proprio else None,
+        rewards=np.asarray(rewards, np.float32),
+        success=np.asarray(success, bool),
+    )
 
 
 __all__ = ("record_episodes", "RecordReport", "episode_name", "step_success", "clip_action")

@@ -68,13 +68,22 @@ class Results:
             s["cells"] += 1
             s["max_success"].append(c["max_success"])
             s["tasks"].setdefault(f"{c['suite']}/{c['task']}", []).append(c["max_success"])
-        return {m: {"cells": s["cells"], "mean_max_success": _mean(s["max_success"]),
-                    "tasks": {t: _mean(v) for t, v in sorted(s["tasks"].items())}}
-                for m, s in sorted(out.items())}
+        return {
+            m: {
+                "cells": s["cells"],
+                "mean_max_success": _mean(s["max_success"]),
+                "tasks": {t: _mean(v) for t, v in sorted(s["tasks"].items())},
+            }
+            for m, s in sorted(out.items())
+        }
 
     def to_dict(self) -> Dict[str, Any]:
-        return {"format": FORMAT, "config": self.config, "cells": dict(sorted(self.cells.items())),
-                "summary": self.summary()}
+        return {
+            "format": FORMAT,
+            "config": self.config,
+            "cells": dict(sorted(self.cells.items())),
+            "summary": self.summary(),
+        }
 
     def save(self) -> None:
         self.dir.mkdir(parents=True, exist_ok=True)
@@ -117,8 +126,10 @@ def markdown_table(runs: Iterable[Results]) -> str:
     if len(lines) == 2:
         lines.append("| " + " | ".join(["(no finished cells)"] + [""] * (len(head) - 1)) + " |")
     lines.append("")
-    lines.append("Values: mean over BC seeds x base seeds of the maximum success rate over evaluations, in %"
-                 " (DMControl: maximum return / 10).")
+    lines.append(
+        "Values: mean over BC seeds x base seeds of the maximum success rate over evaluations, in %"
+        " (DMControl: maximum return / 10)."
+    )
     return "\n".join(lines)
 
 

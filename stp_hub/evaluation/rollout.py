@@ -71,8 +71,9 @@ def _batch_of_one(obs: Any) -> Any:
     return np.asarray(obs)[None]
 
 
-def evaluate(env: Any, act: Act, seeds: Sequence[int], *, rule: str = "final", progress: bool = False,
-             desc: str = "evaluating") -> EvalResult:
+def evaluate(
+    env: Any, act: Act, seeds: Sequence[int], *, rule: str = "final", progress: bool = False, desc: str = "evaluating"
+) -> EvalResult:
     """Run one trajectory per seed with ``act(obs_batch) -> actions`` and score it.
 
     ``env`` is a vector env (trajectories run ``num_envs`` at a time) or a single env (one at
@@ -93,13 +94,13 @@ def evaluate(env: Any, act: Act, seeds: Sequence[int], *, rule: str = "final", p
     bar = tqdm(total=len(seeds), desc=desc, unit="traj", disable=not progress, leave=False)
     try:
         for start in range(0, len(seeds), n):
-            chunk = seeds[start:start + n]
+            chunk = seeds[start : start + n]
             padded = chunk + [chunk[-1]] * (n - len(chunk))  # surplus sub-envs run, and are ignored
             t0 = time.perf_counter()
             obs, _ = env.reset(seed=padded if vector else padded[0])
             result.timings["env"] += time.perf_counter() - t0
             done = np.zeros(n, bool)
-            done[len(chunk):] = True
+            done[len(chunk) :] = True
             ok, any_ok, ret = np.zeros(n, bool), np.zeros(n, bool), np.zeros(n)
             while not done.all():
                 t0 = time.perf_counter()

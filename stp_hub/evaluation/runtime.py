@@ -73,10 +73,13 @@ def check_rendering() -> str:
         raise RenderingUnavailableError('MuJoCo is not installed: pip install "stp-hub[eval]"') from e
     problem = _probe(mujoco)
     if problem:
-        hint = ("install EGL (apt-get install libegl1 libegl-mesa0) or OSMesa (libosmesa6) and set "
-                "MUJOCO_GL=egl or MUJOCO_GL=osmesa")
-        raise RenderingUnavailableError(f"MuJoCo cannot render offscreen with MUJOCO_GL={backend or '(unset)'} "
-                                        f"({problem}); {hint}")
+        hint = (
+            "install EGL (apt-get install libegl1 libegl-mesa0) or OSMesa (libosmesa6) and set "
+            "MUJOCO_GL=egl or MUJOCO_GL=osmesa"
+        )
+        raise RenderingUnavailableError(
+            f"MuJoCo cannot render offscreen with MUJOCO_GL={backend or '(unset)'} ({problem}); {hint}"
+        )
     _checked = backend
     return backend
 

@@ -14,5 +14,12 @@ from .compile import InferenceCompiler
 from .extractor import OUTPUTS, FeatureExtractor
 from .fused import FUSED_ROWS, FusedBlocks, fused_blocks_enabled, set_fused_blocks
 
-__all__ = ["FeatureExtractor", "OUTPUTS", "FusedBlocks", "FUSED_ROWS", "set_fused_blocks",
-           "fused_blocks_enabled", "InferenceCompiler"]
+__all__ = [
+    "FeatureExtractor",
+    "OUTPUTS",
+    "FusedBlocks",
+    "FUSED_ROWS",
+    "set_fused_blocks",
+    "fused_blocks_enabled",
+    "InferenceCompiler",
+]

@@ -57,8 +57,9 @@ class InferenceCompiler:
     def enabled(self) -> bool:
         return self.opts is not None
 
-    def enable(self, model: nn.Module, *, backend: str = "inductor", freezing: bool = True,
-               dynamic: Optional[bool] = None) -> None:
+    def enable(
+        self, model: nn.Module, *, backend: str = "inductor", freezing: bool = True, dynamic: Optional[bool] = None
+    ) -> None:
         self.opts = {"backend": backend, "freezing": bool(freezing), "dynamic": dynamic}
         self.invalidate()  # a fresh call also picks up weights changed in place
         self._compile(model)
@@ -98,9 +99,12 @@ class InferenceCompiler:
 
     def _failed(self, error: BaseException) -> None:
         first = " ".join(str(error).split())[:300] or type(error).__name__
-        warnings.warn(f"torch.compile failed ({type(error).__name__}: {first}); stp_hub runs this encoder eager "
-                      "(same results, slower). Call enc.compile_for_inference() again to retry.",
-                      RuntimeWarning, stacklevel=4)
+        warnings.warn(
+            f"torch.compile failed ({type(error).__name__}: {first}); stp_hub runs this encoder eager "
+            "(same results, slower). Call enc.compile_for_inference() again to retry.",
+            RuntimeWarning,
+            stacklevel=4,
+        )
         self.opts = None
         self.compiled = None
 

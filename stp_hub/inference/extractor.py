@@ -53,12 +53,22 @@ class FeatureExtractor:
     the GPU until the end, so the CPU prepares batch i+1 while the GPU runs batch i.
     """
 
-    def __init__(self, model: nn.Module, *, output: str = "cls", batch_size: Optional[int] = 32,
-                 num_threads: Optional[int] = None, out_dtype: Optional[torch.dtype] = torch.float32,
-                 out_device: DeviceLike = "cpu", normalised: bool = False) -> None:
+    def __init__(
+        self,
+        model: nn.Module,
+        *,
+        output: str = "cls",
+        batch_size: Optional[int] = 32,
+        num_threads: Optional[int] = None,
+        out_dtype: Optional[torch.dtype] = torch.float32,
+        out_device: DeviceLike = "cpu",
+        normalised: bool = False,
+    ) -> None:
         if not hasattr(model, "data_config"):
-            raise InvalidInputTypeError(f"FeatureExtractor needs an STPEncoder (with a data_config), got {type(model).__name__}; "
-                            "load one with stp_hub.load_stp(...)")
+            raise InvalidInputTypeError(
+                f"FeatureExtractor needs an STPEncoder (with a data_config), got {type(model).__name__}; "
+                "load one with stp_hub.load_stp(...)"
+            )
         self.model = model
         self.output = _check_output(output)
         self.batch_size = _check_batch_size(batch_size)
@@ -101,8 +111,9 @@ class FeatureExtractor:
         if check is not None:
             return check(x)
         if not isinstance(x, torch.Tensor) or not x.is_floating_point():
-            raise InvalidInputError("normalised input must be a float tensor (N, 3, H, W) normalised with the "
-                             "model's mean/std")
+            raise InvalidInputError(
+                "normalised input must be a float tensor (N, 3, H, W) normalised with the model's mean/std"
+            )
         return x.to(device=device, dtype=dtype)
 
     def _wants_grad(self, images: Any, grad: Optional[bool]) -> bool:
@@ -118,20 +129,30 @@ class FeatureExtractor:
         return any(p.requires_grad for p in self.model.parameters())
 
     # ------------------------------------------------------------------ the call
-    def __call__(self, images: ImageInput, *, output: Optional[str] = None, batch_size: Any = _KEEP,
-                 num_threads: Any = _KEEP, out_dtype: Any = _KEEP, out_device: Any = _KEEP,
-                 progress: bool = False, grad: Optional[bool] = None) -> torch.Tensor:
+    def __call__(
+        self,
+        images: ImageInput,
+        *,
+        output: Optional[str] = None,
+        batch_size: Any = _KEEP,
+        num_threads: Any = _KEEP,
+        out_dtype: Any = _KEEP,
+        out_device: Any = _KEEP,
+        progress: bool = False,
+        grad: Optional[bool] = None,
+    ) -> torch.Tensor:
         output = self.output if output is None else _check_output(output)
         bs = self.batch_size if batch_size is _KEEP else _check_batch_size(batch_size)
         threads = self.num_threads if num_threads is _KEEP else num_threads
         odtype = self.out_dtype if out_dtype is _KEEP else _check_out_dtype(out_dtype)
-        odevice = self.out_device if out_device is _KEEP else (None if out_device is None
-                                                                else torch.device(out_device))
+        odevice = self.out_device if out_device is _KEEP else (None if out_device is None else torch.device(out_device))
         if output != "cls" and not hasattr(self.model, "forward_tokens"):
-            raise InvalidInputTypeError(f"output={output!r} needs an STPEncoder (forward_tokens), got "
-                            f"{type(self.model).__name__}; use output='cls'")
+            raise InvalidInputTypeError(
+                f"output={output!r} needs an STPEncoder (forward_tokens), got "
+                f"{type(self.model).__name__}; use output='cls'"
+            )
         with_grad = self._wants_grad(images, grad)
-        with thread_limit(threads), (nullcontext() if with_grad else torch.no_grad()):
+        with thread_limit(threads), nullcontext() if with_grad else torch.no_grad():
             device, dtype = self._device_dtype()
             batches, total = self._batches(images, bs, device, dtype)
             if progress:
@@ -151,8 +172,9 @@ class FeatureExtractor:
                 elif x.dtype == torch.uint8 and fold:
                     feats = self._features(x.to(device, non_blocking=True), output, raw=True)
                 else:
-                    feats = self._features(self.preprocessor.normalise(x, device, dtype), output, raw=False,
-                                           hooked=hooked)
+                    feats = self._features(
+                        self.preprocessor.normalise(x, device, dtype), output, raw=False, hooked=hooked
+                    )
                 # a copy for [CLS], so the batch's token tensor is freed; stays on the device until the end
                 outs.append(feats.to(dtype=odtype or feats.dtype, copy=output == "cls"))
             out = outs[0] if len(outs) == 1 else torch.cat(outs, 0)
@@ -182,8 +204,7 @@ class FeatureExtractor:
         if raw:
             w, b = self.folded(m)
             compiler = getattr(m, "_compiler", None)
-            tokens = (compiler.run(m, "uint8", x, w, b) if compiler is not None
-                      else forward_features_uint8(m, x, w, b))
+            tokens = compiler.run(m, "uint8", x, w, b) if compiler is not None else forward_features_uint8(m, x, w, b)
         else:
             tokens = m.forward_tokens(x)
         if output == "tokens":
@@ -193,19 +214,25 @@ class FeatureExtractor:
         p = m.patch_embed.patch_size
         ph, pw = (p, p) if isinstance(p, int) else p
         gh, gw = x.shape[-2] // ph, x.shape[-1] // pw
-        patches = tokens[:, getattr(m, "num_prefix_tokens", 1):]
+        patches = tokens[:, getattr(m, "num_prefix_tokens", 1) :]
         return patches.transpose(1, 2).reshape(x.shape[0], patches.shape[-1], gh, gw)
 
     def __repr__(self) -> str:
-        return (f"FeatureExtractor({type(self.model).__name__}, output={self.output!r}, batch_size={self.batch_size}, "
-                f"out_dtype={self.out_dtype}, out_device={self.out_device}, normalised={self.normalised})")
+        return (
+            f"FeatureExtractor({type(self.model).__name__}, output={self.output!r}, batch_size={self.batch_size}, "
+            f"out_dtype={self.out_dtype}, out_device={self.out_device}, normalised={self.normalised})"
+        )
 
 
 def _has_hooks(model: nn.Module) -> bool:
     from torch.nn.modules import module as _m
 
-    return bool(model._forward_hooks or model._forward_pre_hooks or getattr(_m, "_global_forward_hooks", None)
-                or getattr(_m, "_global_forward_pre_hooks", None))
+    return bool(
+        model._forward_hooks
+        or model._forward_pre_hooks
+        or getattr(_m, "_global_forward_hooks", None)
+        or getattr(_m, "_global_forward_pre_hooks", None)
+    )
 
 
 def _check_output(output: str) -> str:
@@ -217,7 +244,9 @@ def _check_output(output: str) -> str:
 def _check_out_dtype(dtype: Optional[torch.dtype]) -> Optional[torch.dtype]:
     """Features are floats: an integer or bool ``out_dtype`` would truncate them with no error."""
     if dtype is not None and dtype not in FLOAT_DTYPES:
-        raise InvalidInputError(f"out_dtype must be a floating dtype (float32, bfloat16, float16, float64), got {dtype}")
+        raise InvalidInputError(
+            f"out_dtype must be a floating dtype (float32, bfloat16, float16, float64), got {dtype}"
+        )
     return dtype
 
 

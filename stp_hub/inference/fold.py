@@ -23,10 +23,18 @@ def can_fold(model: nn.Module) -> bool:
     pe = getattr(model, "patch_embed", None)
     proj = getattr(pe, "proj", None)
     cfg = getattr(model, "data_config", None)
-    return (isinstance(proj, nn.Conv2d) and cfg is not None and proj.in_channels == len(cfg.mean) == 3
-            and proj.groups == 1 and isinstance(proj.padding, tuple) and not any(proj.padding)
-            and not getattr(pe, "flatten", True) and not getattr(pe, "dynamic_img_pad", False)
-            and str(getattr(pe, "output_fmt", "")).endswith("NHWC") and hasattr(model, "_pos_embed"))
+    return (
+        isinstance(proj, nn.Conv2d)
+        and cfg is not None
+        and proj.in_channels == len(cfg.mean) == 3
+        and proj.groups == 1
+        and isinstance(proj.padding, tuple)
+        and not any(proj.padding)
+        and not getattr(pe, "flatten", True)
+        and not getattr(pe, "dynamic_img_pad", False)
+        and str(getattr(pe, "output_fmt", "")).endswith("NHWC")
+        and hasattr(model, "_pos_embed")
+    )
 
 
 def fold_patch_embed(proj: nn.Conv2d, mean: Sequence[float], std: Sequence[float]) -> Folded:
@@ -34,8 +42,11 @@ def fold_patch_embed(proj: nn.Conv2d, mean: Sequence[float], std: Sequence[float
     w = proj.weight.detach().to("cpu", torch.float64)
     m = torch.tensor(tuple(mean), dtype=torch.float64).view(1, -1, 1, 1)
     s = torch.tensor(tuple(std), dtype=torch.float64).view(1, -1, 1, 1)
-    bias = (proj.bias.detach().to("cpu", torch.float64) if proj.bias is not None
-            else torch.zeros(w.shape[0], dtype=torch.float64))
+    bias = (
+        proj.bias.detach().to("cpu", torch.float64)
+        if proj.bias is not None
+        else torch.zeros(w.shape[0], dtype=torch.float64)
+    )
     wf = w / (255.0 * s)
     bf = bias - (w * (m / s)).sum(dim=(1, 2, 3))
     return wf.to(proj.weight.device, proj.weight.dtype), bf.to(proj.weight.device, proj.weight.dtype)

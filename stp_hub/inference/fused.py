@@ -74,7 +74,7 @@ def in_row_chunks(fn: Callable[..., torch.Tensor], x: torch.Tensor, tokens: int,
     step = max(1, FUSED_ROWS // tokens)
     if x.shape[0] <= step:
         return fn(x, *extra)
-    return torch.cat([fn(x[i:i + step], *extra) for i in range(0, x.shape[0], step)], 0)
+    return torch.cat([fn(x[i : i + step], *extra) for i in range(0, x.shape[0], step)], 0)
 
 
 def plain_block(blk: nn.Module) -> bool:
@@ -84,10 +84,14 @@ def plain_block(blk: nn.Module) -> bool:
     if type(blk) is not Block or type(a) is not Attention or type(m) is not Mlp or blk.training:
         return False
     identities = (blk.ls1, blk.ls2, blk.drop_path1, blk.drop_path2, a.q_norm, a.k_norm, a.norm, m.norm)
-    return (all(isinstance(i, nn.Identity) for i in identities)
-            and a.fused_attn and isinstance(m.act, nn.GELU) and m.act.approximate == "none"
-            and all(isinstance(n, nn.LayerNorm) for n in (blk.norm1, blk.norm2))
-            and all(isinstance(lin, nn.Linear) and lin.bias is not None for lin in (a.qkv, a.proj, m.fc1, m.fc2)))
+    return (
+        all(isinstance(i, nn.Identity) for i in identities)
+        and a.fused_attn
+        and isinstance(m.act, nn.GELU)
+        and m.act.approximate == "none"
+        and all(isinstance(n, nn.LayerNorm) for n in (blk.norm1, blk.norm2))
+        and all(isinstance(lin, nn.Linear) and lin.bias is not None for lin in (a.qkv, a.proj, m.fc1, m.fc2))
+    )
 
 
 def _has_hooks(modules: Iterable[nn.Module]) -> bool:
@@ -187,8 +191,15 @@ class FusedBlocks(nn.Sequential):
 
     def can_fuse(self, x: torch.Tensor) -> bool:
         """CPU fp32/bf16 eager inference through stock blocks, nothing observing the modules."""
-        if (not self.fuse or not fused_blocks_enabled() or x.device.type != "cpu" or x.dim() != 3
-                or len(self) == 0 or not mkldnn_fused(x.dtype) or tracing()):
+        if (
+            not self.fuse
+            or not fused_blocks_enabled()
+            or x.device.type != "cpu"
+            or x.dim() != 3
+            or len(self) == 0
+            or not mkldnn_fused(x.dtype)
+            or tracing()
+        ):
             return False
         if torch.is_grad_enabled() and (x.requires_grad or any(p.requires_grad for p in self[0].parameters())):
             return False
@@ -203,11 +214,22 @@ def _fused_failed(error: BaseException) -> None:
     global _FAILED
     first = " ".join(str(error).split())[:300] or type(error).__name__
     _FAILED = f"{type(error).__name__}: {first}"
-    warnings.warn(f"stp_hub's fused CPU blocks failed ({_FAILED}); using the plain blocks from now on in this "
-                  "process (same results, slower). stp_hub.inference.set_fused_blocks(False) (or "
-                  "STP_HUB_FUSED=0) turns the fused path off; set_fused_blocks(True) retries it.",
-                  RuntimeWarning, stacklevel=3)
+    warnings.warn(
+        f"stp_hub's fused CPU blocks failed ({_FAILED}); using the plain blocks from now on in this "
+        "process (same results, slower). stp_hub.inference.set_fused_blocks(False) (or "
+        "STP_HUB_FUSED=0) turns the fused path off; set_fused_blocks(True) retries it.",
+        RuntimeWarning,
+        stacklevel=3,
+    )
 
 
-__all__ = ["FusedBlocks", "FUSED_ROWS", "set_fused_blocks", "fused_blocks_enabled", "mkldnn_fused",
-           "in_row_chunks", "fused_block", "plain_block"]
+__all__ = [
+    "FusedBlocks",
+    "FUSED_ROWS",
+    "set_fused_blocks",
+    "fused_blocks_enabled",
+    "mkldnn_fused",
+    "in_row_chunks",
+    "fused_block",
+    "plain_block",
+]

@@ -51,8 +51,18 @@ from .images import image_files, read_image
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-__all__ = ["IMAGE_KEY", "OPTIONAL_KEYS", "EPISODE_SUFFIXES", "FOLDER_ARRAYS", "EpisodeError", "Episode",
-           "read_episode", "write_episode", "EpisodeFrames", "check_keys"]
+__all__ = [
+    "IMAGE_KEY",
+    "OPTIONAL_KEYS",
+    "EPISODE_SUFFIXES",
+    "FOLDER_ARRAYS",
+    "EpisodeError",
+    "Episode",
+    "read_episode",
+    "write_episode",
+    "EpisodeFrames",
+    "check_keys",
+]
 
 #: The image key of a one-view episode.
 IMAGE_KEY = "images"
@@ -75,12 +85,16 @@ class EpisodeNotFoundError(STPHubError, FileNotFoundError):
 
 
 def _deprecated(msg: str) -> None:
-    warnings.warn(f"{msg}; this is deprecated and stops working in a later release ({_CONTRACT}).",
-                  DeprecationWarning, stacklevel=3)
+    warnings.warn(
+        f"{msg}; this is deprecated and stops working in a later release ({_CONTRACT}).",
+        DeprecationWarning,
+        stacklevel=3,
+    )
 
 
-def check_keys(names: Sequence[str], image_keys: Sequence[str], where: str,
-               optional: Sequence[str] = OPTIONAL_KEYS) -> None:
+def check_keys(
+    names: Sequence[str], image_keys: Sequence[str], where: str, optional: Sequence[str] = OPTIONAL_KEYS
+) -> None:
     """Raise :class:`EpisodeError` for a key the contract does not know (with a did-you-mean)."""
     known = list(image_keys) + list(optional)
     for name in names:
@@ -89,8 +103,9 @@ def check_keys(names: Sequence[str], image_keys: Sequence[str], where: str,
         close = difflib.get_close_matches(name, known, n=1, cutoff=0.6)
         hint = f"did you mean {close[0]!r}? " if close else ""
         view = " or name it in image_keys=(...) if it is a camera view" if image_keys else ""
-        raise EpisodeError(f"{where}: unknown key {name!r}; {hint}the known keys are {known}. Rename or "
-                           f"drop it{view} ({_CONTRACT}).")
+        raise EpisodeError(
+            f"{where}: unknown key {name!r}; {hint}the known keys are {known}. Rename or drop it{view} ({_CONTRACT})."
+        )
 
 
 @dataclass
@@ -128,8 +143,7 @@ class Episode:
 # ---------------------------------------------------------------------------- checks
 def _check_frames(a: np.ndarray, where: str, *, allow_float: bool) -> np.ndarray:
     if a.ndim != 4 or a.shape[-1] != 3:
-        hint = (" (this looks channels-first: store x.transpose(0, 2, 3, 1))"
-                if a.ndim == 4 and a.shape[1] == 3 else "")
+        hint = " (this looks channels-first: store x.transpose(0, 2, 3, 1))" if a.ndim == 4 and a.shape[1] == 3 else ""
         raise EpisodeError(f"{where}: images must be (T, H, W, 3) RGB, got shape {a.shape}{hint}")
     if a.shape[0] == 0:
         raise EpisodeError(f"{where}: the episode has no frames")
@@ -138,14 +152,19 @@ def _check_frames(a: np.ndarray, where: str, *, allow_float: bool) -> np.ndarray
     if allow_float and np.issubdtype(a.dtype, np.floating):
         lo, hi = float(np.min(a)), float(np.max(a))  # NaN propagates, and fails the range check
         if not (lo >= 0.0 and hi <= 1.0):
-            raise EpisodeError(f"{where}: float images must hold values in [0, 1], got [{lo:.4g}, {hi:.4g}]"
-                               f"{' (looks like 0-255: store uint8)' if hi > 2 else ''}; the contract is uint8 "
-                               "(0-255)")
-        _deprecated(f"{where}: float images (dtype {a.dtype}); the contract is uint8, e.g. "
-                    "(x * 255).round().astype(np.uint8)")
+            raise EpisodeError(
+                f"{where}: float images must hold values in [0, 1], got [{lo:.4g}, {hi:.4g}]"
+                f"{' (looks like 0-255: store uint8)' if hi > 2 else ''}; the contract is uint8 "
+                "(0-255)"
+            )
+        _deprecated(
+            f"{where}: float images (dtype {a.dtype}); the contract is uint8, e.g. (x * 255).round().astype(np.uint8)"
+        )
         return a
-    raise EpisodeError(f"{where}: images must be uint8 (0-255), got dtype {a.dtype}; convert floats in "
-                       "[0, 1] with (x * 255).round().astype(np.uint8)")
+    raise EpisodeError(
+        f"{where}: images must be uint8 (0-255), got dtype {a.dtype}; convert floats in "
+        "[0, 1] with (x * 255).round().astype(np.uint8)"
+    )
 
 
 def _check_steps(a: Any, name: str, length: int, where: str) -> np.ndarray:
@@ -153,8 +172,10 @@ def _check_steps(a: Any, name: str, length: int, where: str) -> np.ndarray:
     a = np.asarray(a)
     if name == "success":
         if a.shape != (length,) or a.dtype != np.bool_:
-            raise EpisodeError(f"{where}: success must be a ({length},) bool array, got {a.dtype} {a.shape}; "
-                               "store np.asarray(x, dtype=bool)")
+            raise EpisodeError(
+                f"{where}: success must be a ({length},) bool array, got {a.dtype} {a.shape}; "
+                "store np.asarray(x, dtype=bool)"
+            )
         return a
     if name in FOLDER_ARRAYS and a.ndim == 1:
         a = a[:, None]
@@ -168,16 +189,20 @@ def _check_steps(a: Any, name: str, length: int, where: str) -> np.ndarray:
     bad = ~np.isfinite(a.reshape(length, -1)).all(axis=1) if a.size else np.zeros(0, bool)
     if bad.any():
         steps = np.flatnonzero(bad)
-        raise EpisodeError(f"{where}: {name} holds non-finite values (NaN or inf) at step(s) "
-                           f"{steps[:5].tolist()}{' ...' if steps.size > 5 else ''}; episodes must be finite")
+        raise EpisodeError(
+            f"{where}: {name} holds non-finite values (NaN or inf) at step(s) "
+            f"{steps[:5].tolist()}{' ...' if steps.size > 5 else ''}; episodes must be finite"
+        )
     return a.astype(np.float32)
 
 
 def _check_meta(a: Any, where: str) -> Dict[str, Any]:
     a = np.asarray(a)
     if a.ndim != 0 or a.dtype.kind != "U":
-        raise EpisodeError(f"{where}: meta must be a 0-d string array holding JSON, got {a.dtype} {a.shape}; "
-                           "store np.array(json.dumps({...}))")
+        raise EpisodeError(
+            f"{where}: meta must be a 0-d string array holding JSON, got {a.dtype} {a.shape}; "
+            "store np.array(json.dumps({...}))"
+        )
     try:
         meta = json.loads(str(a.item()))
     except ValueError as e:
@@ -187,16 +212,24 @@ def _check_meta(a: Any, where: str) -> Dict[str, Any]:
     return meta
 
 
-def _assemble(where: str, views: Sequence[np.ndarray], image_keys: Sequence[str], extra: Mapping[str, Any],
-              *, allow_float: bool) -> Episode:
-    arrays = [_check_frames(np.asarray(v), f"{where}[{k}]" if len(image_keys) > 1 or k != IMAGE_KEY else where,
-                            allow_float=allow_float) for k, v in zip(image_keys, views)]
+def _assemble(
+    where: str, views: Sequence[np.ndarray], image_keys: Sequence[str], extra: Mapping[str, Any], *, allow_float: bool
+) -> Episode:
+    arrays = [
+        _check_frames(
+            np.asarray(v), f"{where}[{k}]" if len(image_keys) > 1 or k != IMAGE_KEY else where, allow_float=allow_float
+        )
+        for k, v in zip(image_keys, views)
+    ]
     lengths = {a.shape[0] for a in arrays}
     if len(lengths) > 1:
         raise EpisodeError(f"{where}: views have different numbers of frames {sorted(lengths)}")
     t = arrays[0].shape[0]
-    steps = {k: _check_steps(extra[k], k, t, where) for k in ("actions", "proprio", "rewards", "success")
-             if extra.get(k) is not None}
+    steps = {
+        k: _check_steps(extra[k], k, t, where)
+        for k in ("actions", "proprio", "rewards", "success")
+        if extra.get(k) is not None
+    }
     meta = _check_meta(extra["meta"], where) if "meta" in extra else {}
     return Episode(arrays, meta=meta, image_keys=tuple(image_keys), **steps)
 
@@ -222,8 +255,10 @@ def read_episode(path: PathLike, image_keys: Sequence[str] = (IMAGE_KEY,)) -> Ep
     keys = _image_keys(image_keys)
     if path.is_dir():
         if len(keys) != 1:
-            raise EpisodeError(f"{where}: an image folder holds one view, but image_keys={list(keys)}; "
-                               "store multi-view episodes as .npz files with one key per view")
+            raise EpisodeError(
+                f"{where}: an image folder holds one view, but image_keys={list(keys)}; "
+                "store multi-view episodes as .npz files with one key per view"
+            )
         files = image_files(path)
         if not files:
             from .images import IMAGE_EXTENSIONS
@@ -234,8 +269,12 @@ def read_episode(path: PathLike, image_keys: Sequence[str] = (IMAGE_KEY,)) -> Ep
         if len(sizes) > 1:
             raise EpisodeError(f"{where}: frames have different sizes {sorted(sizes)}; resize them to one size")
         arrays = sorted(p.stem for p in path.iterdir() if p.is_file() and p.suffix.lower() == ".npy")
-        check_keys([f"{a}.npy" for a in arrays if a not in FOLDER_ARRAYS], (), where,
-                   optional=[f"{a}.npy" for a in FOLDER_ARRAYS])
+        check_keys(
+            [f"{a}.npy" for a in arrays if a not in FOLDER_ARRAYS],
+            (),
+            where,
+            optional=[f"{a}.npy" for a in FOLDER_ARRAYS],
+        )
         extra = {k: _load_npy(path / f"{k}.npy") for k in FOLDER_ARRAYS if (path / f"{k}.npy").is_file()}
         return _assemble(where, [np.stack(frames)], keys, extra, allow_float=True)
     suffix = path.suffix.lower()
@@ -251,8 +290,10 @@ def read_episode(path: PathLike, image_keys: Sequence[str] = (IMAGE_KEY,)) -> Ep
                 names = list(z.files)
                 missing = [k for k in keys if k not in names]
                 if missing:
-                    raise EpisodeError(f"{where}: no array named {missing[0]!r} (has {sorted(names)}); "
-                                       "pass image_keys=(...) naming the image arrays")
+                    raise EpisodeError(
+                        f"{where}: no array named {missing[0]!r} (has {sorted(names)}); "
+                        "pass image_keys=(...) naming the image arrays"
+                    )
                 check_keys(names, keys, where)
                 views = [z[k] for k in keys]
                 extra = {k: z[k] for k in OPTIONAL_KEYS if k in names}
@@ -272,8 +313,9 @@ def _load_npy(path: Path) -> np.ndarray:
     except FileNotFoundError:
         raise EpisodeNotFoundError(f"no episode file at {path}") from None
     except (OSError, ValueError, EOFError) as e:
-        raise EpisodeError(f"{path}: not a readable .npy array ({e}); episodes hold plain numeric arrays, "
-                           "never Python objects") from None
+        raise EpisodeError(
+            f"{path}: not a readable .npy array ({e}); episodes hold plain numeric arrays, never Python objects"
+        ) from None
 
 
 def write_episode(path: PathLike, episode: Episode, *, compress: bool = False, overwrite: bool = False) -> Path:
@@ -322,8 +364,10 @@ def _frame_layout(shape: Tuple[int, ...], dtype: np.dtype, where: str) -> bool:
     if len(shape) != 4 or (shape[-1] != 3 and shape[1] != 3):
         raise EpisodeError(f"{where}: expected an episode of shape (T, H, W, 3), got {shape}.")
     if dtype != np.uint8:
-        raise EpisodeError(f"{where}: expected uint8 frames, got {dtype}; convert with "
-                           "(x * 255).round().astype(np.uint8) if they are floats in [0, 1].")
+        raise EpisodeError(
+            f"{where}: expected uint8 frames, got {dtype}; convert with "
+            "(x * 255).round().astype(np.uint8) if they are floats in [0, 1]."
+        )
     return shape[-1] != 3
 
 
@@ -362,11 +406,15 @@ class EpisodeFrames:
             if len(image_like) == 1 or legacy:
                 key = image_like[0] if len(image_like) == 1 else legacy[0]
                 if check:
-                    _deprecated(f"{self.path}: images read from the array {key!r}; the contract's key is "
-                                f"'{IMAGE_KEY}' (or pass key=)")
+                    _deprecated(
+                        f"{self.path}: images read from the array {key!r}; the contract's key is "
+                        f"'{IMAGE_KEY}' (or pass key=)"
+                    )
             else:
-                raise EpisodeError(f"{self.path}: holds several arrays {names} and none is named "
-                                   f"'{IMAGE_KEY}'; pass key= to say which one holds the frames.")
+                raise EpisodeError(
+                    f"{self.path}: holds several arrays {names} and none is named "
+                    f"'{IMAGE_KEY}'; pass key= to say which one holds the frames."
+                )
         if check:  # other members: known keys, or other camera views (4-D arrays)
             for n in names:
                 if n != key and n not in OPTIONAL_KEYS:
@@ -409,8 +457,9 @@ class EpisodeFrames:
                 chw = _frame_layout(arr.shape, arr.dtype, self.path)
                 n = int(arr.shape[0])
             else:
-                n, chw = self._with_npz(lambda fh, shape, fortran, dtype, off: (int(shape[0]), shape[-1] != 3),
-                                        check=True)
+                n, chw = self._with_npz(
+                    lambda fh, shape, fortran, dtype, off: (int(shape[0]), shape[-1] != 3), check=True
+                )
             if chw:
                 _deprecated(f"{self.path}: channels-first (T, 3, H, W) frames; the contract is (T, H, W, 3)")
             self._length = n
@@ -427,11 +476,14 @@ class EpisodeFrames:
             frames = [np.array(arr[n]) for n in idx]  # copies just these frames off the map
             chw = _frame_layout(arr.shape, arr.dtype, self.path)
         else:
-            def grab(fh: Any, shape: Tuple[int, ...], fortran: bool, dtype: np.dtype,
-                     offset: int) -> Tuple[List[np.ndarray], bool]:
+
+            def grab(
+                fh: Any, shape: Tuple[int, ...], fortran: bool, dtype: np.dtype, offset: int
+            ) -> Tuple[List[np.ndarray], bool]:
                 if fortran:
-                    raise EpisodeError(f"{self.path}: Fortran-ordered arrays are not supported; save with "
-                                       "np.ascontiguousarray.")
+                    raise EpisodeError(
+                        f"{self.path}: Fortran-ordered arrays are not supported; save with np.ascontiguousarray."
+                    )
                 per = int(np.prod(shape[1:])) * dtype.itemsize
                 got: Dict[int, np.ndarray] = {}
                 for n in sorted(set(idx)):  # ascending: a compressed member is read forward once

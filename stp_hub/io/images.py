@@ -21,13 +21,22 @@ if TYPE_CHECKING:  # numpy is imported by read_image only, so the CLI's file fin
 
 PathLike = Union[str, "os.PathLike[str]"]
 
-__all__ = ["IMAGE_EXTENSIONS", "ImageReadError", "ImageNotFoundError", "ImageInputError", "is_image_file",
-           "open_image", "to_rgb",
-           "read_image", "natural_key", "image_files", "find_images"]
+__all__ = [
+    "IMAGE_EXTENSIONS",
+    "ImageReadError",
+    "ImageNotFoundError",
+    "ImageInputError",
+    "is_image_file",
+    "open_image",
+    "to_rgb",
+    "read_image",
+    "natural_key",
+    "image_files",
+    "find_images",
+]
 
 #: File endings read as images (all decoded by Pillow).
-IMAGE_EXTENSIONS: Tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif",
-                                     ".ppm", ".pgm")
+IMAGE_EXTENSIONS: Tuple[str, ...] = (".jpg", ".jpeg", ".png", ".bmp", ".webp", ".tif", ".tiff", ".gif", ".ppm", ".pgm")
 
 _DIGITS = re.compile(r"(\d+)")
 
@@ -74,16 +83,20 @@ def open_image(path: PathLike) -> Any:
             with Image.open(where) as im:
                 frames = getattr(im, "n_frames", 1)
                 if frames > 1:
-                    raise ImageReadError(f"cannot read image {where}: it holds {frames} frames (an animation or a "
-                                         "multi-page file), and which one is meant is ambiguous; save the frame you "
-                                         "want as its own file (e.g. with PIL.ImageSequence)")
+                    raise ImageReadError(
+                        f"cannot read image {where}: it holds {frames} frames (an animation or a "
+                        "multi-page file), and which one is meant is ambiguous; save the frame you "
+                        "want as its own file (e.g. with PIL.ImageSequence)"
+                    )
                 im.load()
                 return to_rgb(ImageOps.exif_transpose(im), where)
     except ImageReadError:
         raise
     except (Image.DecompressionBombError, Image.DecompressionBombWarning) as e:
-        raise ImageReadError(f"cannot read image {where}: too many pixels for a safe decode ({e}); if you trust "
-                             "the file, raise PIL.Image.MAX_IMAGE_PIXELS") from None
+        raise ImageReadError(
+            f"cannot read image {where}: too many pixels for a safe decode ({e}); if you trust "
+            "the file, raise PIL.Image.MAX_IMAGE_PIXELS"
+        ) from None
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError, EOFError, struct.error, MemoryError) as e:
         raise ImageReadError(f"cannot read image {where}: {e}") from None
 
@@ -105,13 +118,17 @@ def to_rgb(img: Any, where: str = "image") -> Any:
         lo, hi = (float(a.min()), float(a.max())) if a.size else (0.0, 0.0)
         if mode == "F":
             if not (np.isfinite(a).all() and lo >= 0.0 and hi <= 1.0):
-                raise ImageReadError(f"cannot read image {where}: a float image must hold values in [0, 1], it holds "
-                                     f"[{lo:.4g}, {hi:.4g}]; rescale it to [0, 1] (or save it as 8-bit)")
+                raise ImageReadError(
+                    f"cannot read image {where}: a float image must hold values in [0, 1], it holds "
+                    f"[{lo:.4g}, {hi:.4g}]; rescale it to [0, 1] (or save it as 8-bit)"
+                )
             g = np.round(a * 255.0)
         else:
             if lo < 0 or hi > 65535:
-                raise ImageReadError(f"cannot read image {where}: 32-bit integer pixels in [{lo:.0f}, {hi:.0f}] do "
-                                     "not fit 16 bits; save it as 8- or 16-bit")
+                raise ImageReadError(
+                    f"cannot read image {where}: 32-bit integer pixels in [{lo:.0f}, {hi:.0f}] do "
+                    "not fit 16 bits; save it as 8- or 16-bit"
+                )
             g = np.round(a / 257.0)
         return Image.fromarray(np.repeat(g.astype(np.uint8)[..., None], 3, -1), "RGB")
     return img if mode == "RGB" else img.convert("RGB")

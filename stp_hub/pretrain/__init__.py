@@ -53,4 +53,4 @@ _LAZY = {
 __all__ = sorted(_LAZY)
 
 
-__getattr__, __dir__ = lazy_attributes('stp_hub.pretrain', _LAZY, globals())
+__getattr__, __dir__ = lazy_attributes("stp_hub.pretrain", _LAZY, globals())

@@ -17,9 +17,13 @@ from ..registry import IMAGENET_MEAN, IMAGENET_STD
 __all__ = ["sample_crop_box", "PairedTransform"]
 
 
-def sample_crop_box(height: int, width: int, scale: Tuple[float, float] = (0.8, 1.0),
-                    ratio: Tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0),
-                    generator: Optional[torch.Generator] = None) -> Tuple[int, int, int, int]:
+def sample_crop_box(
+    height: int,
+    width: int,
+    scale: Tuple[float, float] = (0.8, 1.0),
+    ratio: Tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0),
+    generator: Optional[torch.Generator] = None,
+) -> Tuple[int, int, int, int]:
     """A RandomResizedCrop box ``(top, left, h, w)`` drawn from ``generator``.
 
     The same algorithm, and the same random stream, as torchvision's
@@ -61,10 +65,16 @@ class PairedTransform:
     cannot end up with different boxes.
     """
 
-    def __init__(self, size: int = 224, augment: bool = True,
-                 scale: Tuple[float, float] = (0.8, 1.0),
-                 ratio: Tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0), hflip_p: float = 0.5,
-                 mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> None:
+    def __init__(
+        self,
+        size: int = 224,
+        augment: bool = True,
+        scale: Tuple[float, float] = (0.8, 1.0),
+        ratio: Tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0),
+        hflip_p: float = 0.5,
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+    ) -> None:
         if int(size) < 1:
             raise InvalidInputError(f"size must be a positive number of pixels, got {size}.")
         if not (0 < scale[0] <= scale[1] <= 1.0):
@@ -82,11 +92,14 @@ class PairedTransform:
         self.std = torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1)
 
     def __repr__(self) -> str:
-        return (f"PairedTransform(size={self.size}, augment={self.augment}, scale={self.scale}, "
-                f"ratio={tuple(round(r, 4) for r in self.ratio)}, hflip_p={self.hflip_p})")
+        return (
+            f"PairedTransform(size={self.size}, augment={self.augment}, scale={self.scale}, "
+            f"ratio={tuple(round(r, 4) for r in self.ratio)}, hflip_p={self.hflip_p})"
+        )
 
-    def geometry(self, height: int, width: int,
-                 generator: Optional[torch.Generator] = None) -> Tuple[Tuple[int, int, int, int], bool]:
+    def geometry(
+        self, height: int, width: int, generator: Optional[torch.Generator] = None
+    ) -> Tuple[Tuple[int, int, int, int], bool]:
         """The crop box ``(top, left, h, w)`` and flip decision for one pair."""
         if not self.augment:
             return (0, 0, height, width), False
@@ -94,20 +107,19 @@ class PairedTransform:
         flip = bool(torch.rand(1, generator=generator).item() < self.hflip_p)
         return box, flip
 
-    def __call__(self, frames: torch.Tensor,
-                 generator: Optional[torch.Generator] = None) -> torch.Tensor:
+    def __call__(self, frames: torch.Tensor, generator: Optional[torch.Generator] = None) -> torch.Tensor:
         """``frames``: uint8 (2, 3, H, W) (current, future). Returns float32 (2, 3, S, S)."""
         from torchvision.transforms import InterpolationMode
         from torchvision.transforms.v2 import functional as F
 
         if frames.ndim != 4 or frames.shape[1] != 3 or frames.dtype != torch.uint8:
             raise InvalidInputError(
-                f"expected uint8 frames of shape (N, 3, H, W), got {tuple(frames.shape)} "
-                f"{frames.dtype}."
+                f"expected uint8 frames of shape (N, 3, H, W), got {tuple(frames.shape)} {frames.dtype}."
             )
         (top, left, h, w), flip = self.geometry(frames.shape[-2], frames.shape[-1], generator)
-        out = F.resized_crop(frames, top, left, h, w, [self.size, self.size],
-                             interpolation=InterpolationMode.BICUBIC, antialias=True)
+        out = F.resized_crop(
+            frames, top, left, h, w, [self.size, self.size], interpolation=InterpolationMode.BICUBIC, antialias=True
+        )
         if flip:
             out = F.horizontal_flip(out)
         out = out.to(torch.float32).div_(255.0)

@@ -36,9 +36,21 @@ from ..safe_load import safe_torch_load
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["FORMAT_VERSION", "LAST_NAME", "atomic_torch_save", "atomic_link", "capture_rng_state",
-           "restore_rng_state", "checkpoint_name", "list_checkpoints", "find_checkpoint", "load_checkpoint",
-           "is_run_checkpoint", "prune_checkpoints", "is_temp_file"]
+__all__ = [
+    "FORMAT_VERSION",
+    "LAST_NAME",
+    "atomic_torch_save",
+    "atomic_link",
+    "capture_rng_state",
+    "restore_rng_state",
+    "checkpoint_name",
+    "list_checkpoints",
+    "find_checkpoint",
+    "load_checkpoint",
+    "is_run_checkpoint",
+    "prune_checkpoints",
+    "is_temp_file",
+]
 
 PathLike = Union[str, "os.PathLike[str]"]
 FORMAT_VERSION = 1
@@ -81,10 +93,18 @@ def capture_rng_state(device: Optional[torch.device] = None) -> Dict[str, Any]:
     py_state = random.getstate()
     state: Dict[str, Any] = {
         "torch": torch.get_rng_state(),
-        "numpy": {"kind": str(np_state[0]), "key": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
-                  "pos": int(np_state[2]), "has_gauss": int(np_state[3]), "gauss": float(np_state[4])},
-        "python": {"version": int(py_state[0]), "state": [int(x) for x in py_state[1]],
-                   "gauss": None if py_state[2] is None else float(py_state[2])},
+        "numpy": {
+            "kind": str(np_state[0]),
+            "key": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "gauss": float(np_state[4]),
+        },
+        "python": {
+            "version": int(py_state[0]),
+            "state": [int(x) for x in py_state[1]],
+            "gauss": None if py_state[2] is None else float(py_state[2]),
+        },
         "cuda": None,
     }
     if device is not None and device.type == "cuda":
@@ -96,8 +116,9 @@ def restore_rng_state(state: Mapping[str, Any], device: Optional[torch.device] =
     """Inverse of :func:`capture_rng_state`."""
     torch.set_rng_state(state["torch"].cpu().to(torch.uint8))
     n = state["numpy"]
-    np.random.set_state((n["kind"], n["key"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]),
-                         float(n["gauss"])))
+    np.random.set_state(
+        (n["kind"], n["key"].numpy().astype(np.uint32), int(n["pos"]), int(n["has_gauss"]), float(n["gauss"]))
+    )
     p = state["python"]
     random.setstate((int(p["version"]), tuple(int(x) for x in p["state"]), p["gauss"]))
     if state.get("cuda") is not None and device is not None and device.type == "cuda":
@@ -121,8 +142,9 @@ def list_checkpoints(run_dir: PathLike) -> List[Tuple[int, Path]]:
     return sorted(out)
 
 
-def load_checkpoint(path: PathLike, map_location: Union[str, torch.device] = "cpu",
-                    mmap: bool = False) -> Dict[str, Any]:
+def load_checkpoint(
+    path: PathLike, map_location: Union[str, torch.device] = "cpu", mmap: bool = False
+) -> Dict[str, Any]:
     """Load a file with ``torch.load(weights_only=True)``; errors become one clear :class:`CheckpointError`.
 
     ``mmap=True`` maps the tensors instead of reading them (cheap when only the metadata is needed).
@@ -165,8 +187,9 @@ def find_checkpoint(run_or_file: PathLike) -> Path:
         if is_run_checkpoint(obj):
             return q
         logger.warning("skipping %s: not a stp-pretrain run checkpoint", q)
-    raise CheckpointError(f"{p} holds no readable checkpoint ({LAST_NAME} or checkpoint-N.pth); "
-                          "start a new run instead of --resume")
+    raise CheckpointError(
+        f"{p} holds no readable checkpoint ({LAST_NAME} or checkpoint-N.pth); start a new run instead of --resume"
+    )
 
 
 def _step_of(path: Path) -> int:

@@ -30,84 +30,189 @@ class UsageError(Exception):
 # ---------------------------------------------------------------------------- train
 _TRAIN_OPTIONS: List[Any] = [
     # (flags, dest, kwargs)
-    (("--data",), "data", dict(help="training data: a folder of videos, of frame folders or of .npy/.npz demo "
-                                    "episodes, an EgoClip .csv manifest, or one such file")),
-    (("--data-kind",), "data_kind", dict(choices=["auto", "video", "frames", "egoclip", "demos"],
-                                         help="kind of --data (default: detected)")),
+    (
+        ("--data",),
+        "data",
+        dict(
+            help="training data: a folder of videos, of frame folders or of .npy/.npz demo "
+            "episodes, an EgoClip .csv manifest, or one such file"
+        ),
+    ),
+    (
+        ("--data-kind",),
+        "data_kind",
+        dict(choices=["auto", "video", "frames", "egoclip", "demos"], help="kind of --data (default: detected)"),
+    ),
     (("--data-root",), "data_root", dict(help="EgoClip frame root (default: the manifest's folder)")),
     (("--out",), "out", dict(help="run directory (checkpoints, log.jsonl, run_config.json)")),
-    (("--arch",), "arch", dict(help="encoder: vit-b16 (default), vit-s16, vit-l16, tiny, or a spec such as "
-                                    "'embed_dim=384,depth=12,num_heads=6' or a JSON object")),
-    (("--decoder",), "decoder", dict(help="decoders: 'embed_dim=512,depth=8,num_heads=16' or JSON (default: the "
-                                          "paper's, or the preset's)")),
+    (
+        ("--arch",),
+        "arch",
+        dict(
+            help="encoder: vit-b16 (default), vit-s16, vit-l16, tiny, or a spec such as "
+            "'embed_dim=384,depth=12,num_heads=6' or a JSON object"
+        ),
+    ),
+    (
+        ("--decoder",),
+        "decoder",
+        dict(help="decoders: 'embed_dim=512,depth=8,num_heads=16' or JSON (default: the paper's, or the preset's)"),
+    ),
     (("--epochs",), "epochs", dict(type=int, help="epochs of the schedule (default 50)")),
     (("--warmup-epochs",), "warmup_epochs", dict(type=float, help="linear warmup epochs (default 5)")),
     (("--batch-size",), "batch_size", dict(type=int, help="frame pairs per process per micro-step (default 64)")),
-    (("--effective-batch",), "effective_batch", dict(type=int, help="global batch = batch-size x accum-iter x "
-                                                                    "processes; sets --batch-size")),
+    (
+        ("--effective-batch",),
+        "effective_batch",
+        dict(type=int, help="global batch = batch-size x accum-iter x processes; sets --batch-size"),
+    ),
     (("--accum-iter",), "accum_iter", dict(type=int, help="gradient accumulation steps (default 1)")),
     (("--blr",), "blr", dict(type=float, help="base lr; lr = blr x effective batch / 256 (default 1.5e-4)")),
     (("--lr",), "lr", dict(type=float, help="absolute peak lr (overrides --blr)")),
     (("--min-lr",), "min_lr", dict(type=float, help="final lr of the cosine (default 0)")),
     (("--weight-decay",), "weight_decay", dict(type=float, help="AdamW weight decay on matrices (default 0.05)")),
     (("--clip-grad",), "clip_grad", dict(type=float, help="clip the gradient norm to this value (default off)")),
-    (("--interval",), "interval", dict(type=int, help="frame interval between current and future (default 16; the "
-                                                      "paper uses 4 for most robot demos)")),
-    (("--sampling",), "sampling", dict(choices=["paper", "fixed"], help="'paper': the paper's long/short-clip rule "
-                                       "(default); 'fixed': exactly --interval apart (short demos)")),
+    (
+        ("--interval",),
+        "interval",
+        dict(
+            type=int,
+            help="frame interval between current and future (default 16; the paper uses 4 for most robot demos)",
+        ),
+    ),
+    (
+        ("--sampling",),
+        "sampling",
+        dict(
+            choices=["paper", "fixed"],
+            help="'paper': the paper's long/short-clip rule (default); 'fixed': exactly --interval apart (short demos)",
+        ),
+    ),
     (("--input-size",), "input_size", dict(type=int, help="square input size in pixels (default 224)")),
     (("--mask-ratio-current",), "mask_ratio_current", dict(type=float, help="default 0.75")),
     (("--mask-ratio-future",), "mask_ratio_future", dict(type=float, help="default 0.95")),
-    (("--loss-weights",), "loss_weights", dict(type=float, nargs=2, metavar=("W_CURRENT", "W_FUTURE"),
-                                               help="default 1 1")),
+    (
+        ("--loss-weights",),
+        "loss_weights",
+        dict(type=float, nargs=2, metavar=("W_CURRENT", "W_FUTURE"), help="default 1 1"),
+    ),
     (("--temporal-decoder",), "temporal_decoder", dict(choices=["self-cross", "joint-self"])),
-    (("--precision",), "precision", dict(choices=["bf16", "fp16", "fp32"], help="autocast precision (default bf16; "
-                                                                                "fp16 needs CUDA)")),
+    (
+        ("--precision",),
+        "precision",
+        dict(choices=["bf16", "fp16", "fp32"], help="autocast precision (default bf16; fp16 needs CUDA)"),
+    ),
     (("--device",), "device", dict(choices=["auto", "cpu", "cuda"])),
-    (("--attention",), "attention", dict(choices=["auto", "fused", "math"], help="attention kernel: fused "
-                                         "(scaled_dot_product_attention) or explicit math; auto: fused on GPU, "
-                                         "math on CPU (faster there for these short sequences)")),
+    (
+        ("--attention",),
+        "attention",
+        dict(
+            choices=["auto", "fused", "math"],
+            help="attention kernel: fused "
+            "(scaled_dot_product_attention) or explicit math; auto: fused on GPU, "
+            "math on CPU (faster there for these short sequences)",
+        ),
+    ),
     (("--num-workers",), "num_workers", dict(type=int, help="DataLoader workers per process (default 8)")),
     (("--save-every",), "save_every", dict(type=int, help="checkpoint every N optimizer steps (default 1000)")),
     (("--keep-last",), "keep_last", dict(type=int, help="keep only the newest N periodic checkpoints")),
     (("--log-every",), "log_every", dict(type=int, help="log.jsonl record every N steps (default 10)")),
     (("--seed",), "seed", dict(type=int, help="seed of data order, augmentation, masks and init (default 0)")),
-    (("--init",), "init", dict(help="post-pre-training: start from full weights (encoder + decoders): 'vit-b16' or a "
-                                    "file in the published layout")),
-    (("--init-encoder",), "init_encoder", dict(help="hybrid pre-training: encoder from an ImageNet-MAE (timm or MAE "
-                                                    "key layout) or STP checkpoint, fresh decoders")),
-    (("--resume",), "resume", dict(help="continue a run: its directory (latest checkpoint) or a checkpoint file; "
-                                        "options not given are taken from it")),
-    (("--max-steps",), "max_steps", dict(type=int, help="stop after this many optimizer steps in total (the "
-                                                        "schedule still spans --epochs)")),
+    (
+        ("--init",),
+        "init",
+        dict(
+            help="post-pre-training: start from full weights (encoder + decoders): 'vit-b16' or a "
+            "file in the published layout"
+        ),
+    ),
+    (
+        ("--init-encoder",),
+        "init_encoder",
+        dict(
+            help="hybrid pre-training: encoder from an ImageNet-MAE (timm or MAE "
+            "key layout) or STP checkpoint, fresh decoders"
+        ),
+    ),
+    (
+        ("--resume",),
+        "resume",
+        dict(
+            help="continue a run: its directory (latest checkpoint) or a checkpoint file; "
+            "options not given are taken from it"
+        ),
+    ),
+    (
+        ("--max-steps",),
+        "max_steps",
+        dict(type=int, help="stop after this many optimizer steps in total (the schedule still spans --epochs)"),
+    ),
     (("--revision",), "revision", dict(help="hub revision for --init vit-b16")),
 ]
 
 
 #: TrainConfig field -> the ``train`` flag that sets it (ConfigError messages name fields).
 _FIELD_FLAGS: Dict[str, str] = {dest: flags[0] for flags, dest, _ in _TRAIN_OPTIONS}
-_FIELD_FLAGS.update(augment="--no-augment", norm_pix_loss="--no-norm-pix-loss",
-                    grad_checkpointing="--grad-checkpointing", tensorboard="--tensorboard", progress="--no-progress",
-                    offline="--offline")
+_FIELD_FLAGS.update(
+    augment="--no-augment",
+    norm_pix_loss="--no-norm-pix-loss",
+    grad_checkpointing="--grad-checkpointing",
+    tensorboard="--tensorboard",
+    progress="--no-progress",
+    offline="--offline",
+)
 
 
 def _add_train(sub: Any) -> None:
-    p = sub.add_parser("train", help="run STP (post-)pre-training",
-                       description="Run STP pre-training (or post-pre-training with --init vit-b16).")
+    p = sub.add_parser(
+        "train",
+        help="run STP (post-)pre-training",
+        description="Run STP pre-training (or post-pre-training with --init vit-b16).",
+    )
     for flags, dest, kw in _TRAIN_OPTIONS:
         p.add_argument(*flags, dest=dest, default=None, **kw)
-    p.add_argument("--no-augment", dest="augment", action="store_const", const=False, default=None,
-                   help="no RandomResizedCrop / flip")
-    p.add_argument("--no-norm-pix-loss", dest="norm_pix_loss", action="store_const", const=False, default=None,
-                   help="regress raw (normalised-image) pixels instead of per-patch normalised ones")
-    p.add_argument("--grad-checkpointing", dest="grad_checkpointing", action="store_const", const=True, default=None,
-                   help="recompute blocks in backward (less memory)")
-    p.add_argument("--tensorboard", dest="tensorboard", action=argparse.BooleanOptionalAction, default=None,
-                   help="TensorBoard logs in RUN_DIR/tensorboard (default: when tensorboard is installed)")
-    p.add_argument("--no-progress", dest="progress", action="store_const", const=False, default=None,
-                   help="no progress bar")
-    p.add_argument("--offline", dest="offline", action="store_const", const=True, default=None,
-                   help="use only cached hub files for --init vit-b16")
+    p.add_argument(
+        "--no-augment",
+        dest="augment",
+        action="store_const",
+        const=False,
+        default=None,
+        help="no RandomResizedCrop / flip",
+    )
+    p.add_argument(
+        "--no-norm-pix-loss",
+        dest="norm_pix_loss",
+        action="store_const",
+        const=False,
+        default=None,
+        help="regress raw (normalised-image) pixels instead of per-patch normalised ones",
+    )
+    p.add_argument(
+        "--grad-checkpointing",
+        dest="grad_checkpointing",
+        action="store_const",
+        const=True,
+        default=None,
+        help="recompute blocks in backward (less memory)",
+    )
+    p.add_argument(
+        "--tensorboard",
+        dest="tensorboard",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="TensorBoard logs in RUN_DIR/tensorboard (default: when tensorboard is installed)",
+    )
+    p.add_argument(
+        "--no-progress", dest="progress", action="store_const", const=False, default=None, help="no progress bar"
+    )
+    p.add_argument(
+        "--offline",
+        dest="offline",
+        action="store_const",
+        const=True,
+        default=None,
+        help="use only cached hub files for --init vit-b16",
+    )
     p.add_argument("--print-summary", action="store_true", help="print the run summary as JSON at the end")
     p.set_defaults(func=cmd_train)
 
@@ -135,9 +240,12 @@ def cmd_train(args: argparse.Namespace) -> int:
         print(json.dumps({k: v for k, v in summary.items() if k != "history"}))
     elif _is_main():
         loss = summary["loss"]
-        print(f"{PROG}: stopped at step {summary['steps']} of {summary['total_steps']}"
-              + (f", loss {loss:.4f}" if loss is not None else "") + f"; run directory {summary['run_dir']}",
-              file=sys.stderr)
+        print(
+            f"{PROG}: stopped at step {summary['steps']} of {summary['total_steps']}"
+            + (f", loss {loss:.4f}" if loss is not None else "")
+            + f"; run directory {summary['run_dir']}",
+            file=sys.stderr,
+        )
     return 0
 
 
@@ -147,8 +255,13 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     arch, dec = _arch_opts(args)
     result = export_encoder(args.source, args.out_dir, pth=args.pth, overwrite=args.force, arch=arch, decoder=dec)
-    print(f"wrote stp_hub format to {result['out_dir']}" + (f" and {result['pth']}" if result["pth"] else "")
-          + f" (from {result['source']}" + (f", step {result['step']}" if result["step"] is not None else "") + ")")
+    print(
+        f"wrote stp_hub format to {result['out_dir']}"
+        + (f" and {result['pth']}" if result["pth"] else "")
+        + f" (from {result['source']}"
+        + (f", step {result['step']}" if result["step"] is not None else "")
+        + ")"
+    )
     return 0
 
 
@@ -193,8 +306,9 @@ def cmd_visualize(args: argparse.Namespace) -> int:
             raise UsageError(f"--index {args.index} is out of range: {args.video} holds {len(ds)} clip(s)")
         item = ds[args.index]
         current, future = item["current"], item["future"]
-    img = render_prediction_grid(model, current, future, seed=args.seed, size=size,
-                                 scale=args.scale or max(1, 192 // size))
+    img = render_prediction_grid(
+        model, current, future, seed=args.seed, size=size, scale=args.scale or max(1, 192 // size)
+    )
     import io
 
     buf = io.BytesIO()
@@ -222,8 +336,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("visualize", help="PNG grid of a model's current/future predictions (paper Fig. 'vis')")
-    p.add_argument("--checkpoint", required=True, help="run directory, checkpoint file, published full file or "
-                                                       "'vit-b16'")
+    p.add_argument(
+        "--checkpoint", required=True, help="run directory, checkpoint file, published full file or 'vit-b16'"
+    )
     p.add_argument("--current", default=None, help="current frame image")
     p.add_argument("--future", default=None, help="future frame image")
     p.add_argument("--video", default=None, help="a video file or .npy/.npz episode to take a frame pair from")
@@ -246,8 +361,10 @@ def _is_main() -> bool:
 
 def _setup_logging() -> None:
     level = logging.INFO if _is_main() else logging.WARNING
-    logging.basicConfig(level=level, format=f"{PROG}: %(message)s" if _is_main()
-                        else f"{PROG}[rank {os.environ.get('RANK')}]: %(message)s")
+    logging.basicConfig(
+        level=level,
+        format=f"{PROG}: %(message)s" if _is_main() else f"{PROG}[rank {os.environ.get('RANK')}]: %(message)s",
+    )
 
 
 def main(argv: Optional[Sequence[str]] = None) -> int:
@@ -277,8 +394,11 @@ def main(argv: Optional[Sequence[str]] = None) -> int:
     except Exception as e:  # noqa: BLE001 -- still one line: a bug, and it says so
         if os.environ.get("STP_HUB_DEBUG"):
             raise
-        print(f"{PROG}: error: unexpected {type(e).__name__}: {describe_error(e)} (this is a bug in stp_hub; please "
-              "report it; STP_HUB_DEBUG=1 shows the traceback)", file=sys.stderr)
+        print(
+            f"{PROG}: error: unexpected {type(e).__name__}: {describe_error(e)} (this is a bug in stp_hub; please "
+            "report it; STP_HUB_DEBUG=1 shows the traceback)",
+            file=sys.stderr,
+        )
         return 1
 
 

@@ -16,8 +16,17 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 from ..errors import STPHubError
 from ..registry import ArchConfig, DecoderConfig, get_variant, is_registered, list_models
 
-__all__ = ["TrainConfig", "ConfigError", "resolve_arch", "flag_of", "ARCH_PRESETS", "PRECISIONS",
-           "ATTENTION_MODES", "SAMPLINGS", "DATA_KINDS"]
+__all__ = [
+    "TrainConfig",
+    "ConfigError",
+    "resolve_arch",
+    "flag_of",
+    "ARCH_PRESETS",
+    "PRECISIONS",
+    "ATTENTION_MODES",
+    "SAMPLINGS",
+    "DATA_KINDS",
+]
 
 PRECISIONS = ("bf16", "fp16", "fp32")
 ATTENTION_MODES = ("auto", "fused", "math")
@@ -28,9 +37,12 @@ DATA_KINDS = ("auto", "video", "frames", "egoclip", "demos")
 #: ``(encoder fields, decoder fields)``; the encoder's ``img_size`` follows ``input_size``.
 #: ``tiny`` uses 8-px patches so that a 64-px frame still has 64 patches (3 visible at 95 %).
 ARCH_PRESETS: Dict[str, Tuple[Dict[str, Any], Dict[str, Any]]] = {
-    "tiny": ({"patch_size": 8, "embed_dim": 64, "depth": 2, "num_heads": 4},
-             {"embed_dim": 32, "depth": 2, "num_heads": 4}),
+    "tiny": (
+        {"patch_size": 8, "embed_dim": 64, "depth": 2, "num_heads": 4},
+        {"embed_dim": 32, "depth": 2, "num_heads": 4},
+    ),
 }
+
 
 class ConfigError(STPHubError, ValueError):
     """A configuration problem found before training starts (the CLI exits with code 2).
@@ -132,10 +144,10 @@ class TrainConfig:
     def replace(self, **changes: Any) -> "TrainConfig":
         return dataclasses.replace(self, **changes)
 
-
     # ------------------------------------------------------------------ checks without I/O
     def validate(self) -> None:
         """Raise :class:`ConfigError` for values that cannot work, naming the field and a fix."""
+
         def bad(msg: str, *fields: str) -> None:
             raise ConfigError(msg, fields)
 
@@ -143,13 +155,20 @@ class TrainConfig:
             return isinstance(v, int) and not isinstance(v, bool) and v >= 1
 
         if self.data is None and self.resume is None:
-            bad("no training data: data is not set (a folder of videos, frame folders or demo episodes, "
-                "or an EgoClip .csv)", "data")
+            bad(
+                "no training data: data is not set (a folder of videos, frame folders or demo episodes, "
+                "or an EgoClip .csv)",
+                "data",
+            )
         if self.out is None and self.resume is None:
             bad("no run directory: out is not set (the folder for checkpoints and logs)", "out")
         choices: Tuple[Tuple[str, Sequence[str]], ...] = (
-            ("data_kind", DATA_KINDS), ("sampling", SAMPLINGS), ("precision", PRECISIONS),
-            ("attention", ATTENTION_MODES), ("device", ("auto", "cpu", "cuda")))
+            ("data_kind", DATA_KINDS),
+            ("sampling", SAMPLINGS),
+            ("precision", PRECISIONS),
+            ("attention", ATTENTION_MODES),
+            ("device", ("auto", "cpu", "cuda")),
+        )
         for name, allowed in choices:
             if getattr(self, name) not in allowed:
                 bad(f"{name} must be one of {', '.join(allowed)}, got {getattr(self, name)!r}", name)
@@ -163,8 +182,11 @@ class TrainConfig:
         if self.num_workers < 0:
             bad(f"num_workers must be >= 0, got {self.num_workers}", "num_workers")
         if not 0 <= self.warmup_epochs <= self.epochs:
-            bad(f"warmup_epochs ({self.warmup_epochs}) must be between 0 and epochs ({self.epochs})",
-                "warmup_epochs", "epochs")
+            bad(
+                f"warmup_epochs ({self.warmup_epochs}) must be between 0 and epochs ({self.epochs})",
+                "warmup_epochs",
+                "epochs",
+            )
         if self.blr <= 0 or (self.lr is not None and self.lr <= 0):
             bad("the learning rate must be positive (blr / lr)", "blr", "lr")
         if self.min_lr < 0:
@@ -182,8 +204,12 @@ class TrainConfig:
         if len(self.loss_weights) != 2 or min(self.loss_weights) < 0 or max(self.loss_weights) <= 0:
             bad(f"loss_weights must be two non-negative numbers, not both 0, got {self.loss_weights}", "loss_weights")
         if self.init is not None and self.init_encoder is not None:
-            bad("set either init (encoder + decoders, post-pre-training) or init_encoder (encoder only, "
-                "fresh decoders), not both", "init", "init_encoder")
+            bad(
+                "set either init (encoder + decoders, post-pre-training) or init_encoder (encoder only, "
+                "fresh decoders), not both",
+                "init",
+                "init_encoder",
+            )
         if self.keep_last is not None and self.keep_last < 0:
             bad(f"keep_last must be >= 0, got {self.keep_last}", "keep_last")
 
@@ -203,8 +229,10 @@ def _parse_spec(text: str, what: str) -> Dict[str, Any]:
     for part in filter(None, (p.strip() for p in text.split(","))):
         key, sep, value = part.partition("=")
         if not sep:
-            raise ConfigError(f"cannot read {part!r} in the {what} spec {text!r}: expected key=value pairs "
-                              "separated by commas, or a JSON object")
+            raise ConfigError(
+                f"cannot read {part!r} in the {what} spec {text!r}: expected key=value pairs "
+                "separated by commas, or a JSON object"
+            )
         try:
             out[key.strip()] = json.loads(value)
         except json.JSONDecodeError:
@@ -223,8 +251,9 @@ def _build(cls: Any, fields: Mapping[str, Any], what: str) -> Any:
         raise ConfigError(f"invalid {what}: {e}") from None
 
 
-def resolve_arch(spec: str, decoder_spec: Optional[str] = None,
-                 input_size: int = 224) -> Tuple[ArchConfig, DecoderConfig]:
+def resolve_arch(
+    spec: str, decoder_spec: Optional[str] = None, input_size: int = 224
+) -> Tuple[ArchConfig, DecoderConfig]:
     """The ``arch`` / ``decoder`` fields (specs) to configs.
 
     ``spec`` is a registry name (``vit-b16``: published layout, 224 px table), a preset
@@ -245,13 +274,18 @@ def resolve_arch(spec: str, decoder_spec: Optional[str] = None,
             fields = _parse_spec(spec, "architecture")
         p = fields.get("patch_size", ArchConfig.patch_size)
         if "img_size" not in fields and isinstance(p, int) and p > 0 and input_size % p:
-            raise ConfigError(f"input_size {input_size} is not a multiple of the patch size {p}; use e.g. "
-                              f"{max(p, round(input_size / p) * p)}", ("input_size",))
+            raise ConfigError(
+                f"input_size {input_size} is not a multiple of the patch size {p}; use e.g. "
+                f"{max(p, round(input_size / p) * p)}",
+                ("input_size",),
+            )
         arch = _build(ArchConfig, {"img_size": input_size, **fields}, "architecture")
     else:
         names = list_models() + sorted(ARCH_PRESETS)
-        raise ConfigError(f"unknown architecture {spec!r}: use one of {', '.join(names)}, or a spec such as "
-                          "'embed_dim=384,depth=12,num_heads=6' or a JSON object of ArchConfig fields")
+        raise ConfigError(
+            f"unknown architecture {spec!r}: use one of {', '.join(names)}, or a spec such as "
+            "'embed_dim=384,depth=12,num_heads=6' or a JSON object of ArchConfig fields"
+        )
     if decoder_spec:
         dec_fields = {**dec_fields, **_parse_spec(decoder_spec, "decoder")}
     return arch, _build(DecoderConfig, dec_fields, "decoder")

@@ -23,13 +23,13 @@ from .detect import _detect_source, build_dataset
 from .pairs import DatasetUnreadableError, PairDataset
 from .sampling import FrameSampling, check_clip_lengths, sample_pair
 from .sources import (
-                      EPISODE_EXTENSIONS,
-                      IMAGE_EXTENSIONS,
-                      VIDEO_EXTENSIONS,
-                      DemoEpisodeDataset,
-                      EgoClipDataset,
-                      FrameFolderDataset,
-                      VideoFolderDataset,
+    EPISODE_EXTENSIONS,
+    IMAGE_EXTENSIONS,
+    VIDEO_EXTENSIONS,
+    DemoEpisodeDataset,
+    EgoClipDataset,
+    FrameFolderDataset,
+    VideoFolderDataset,
 )
 from .video import ClipReadError
 

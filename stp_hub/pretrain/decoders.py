@@ -51,7 +51,7 @@ class CrossAttention(nn.Module):
         if self.fused_attn:
             out = F.scaled_dot_product_attention(q, k, v)
         else:
-            out = ((q * self.head_dim ** -0.5) @ k.transpose(-2, -1)).softmax(dim=-1) @ v
+            out = ((q * self.head_dim**-0.5) @ k.transpose(-2, -1)).softmax(dim=-1) @ v
         return self.proj(out.transpose(1, 2).reshape(b, lq, c))
 
 
@@ -85,7 +85,7 @@ def joint_self_layout(arch: ArchConfig, dec: DecoderConfig = DecoderConfig()) ->
     is a plain pre-norm block: ``norm1``, ``attn.qkv``, ``attn.proj``, ``norm2``, ``mlp``.
     """
     full = full_layout(arch, dec)
-    spatial = {k[len("decoder_blocks_1."):]: v for k, v in full.items() if k.startswith("decoder_blocks_1.")}
+    spatial = {k[len("decoder_blocks_1.") :]: v for k, v in full.items() if k.startswith("decoder_blocks_1.")}
     out: Dict[str, Shape] = {}
     for k, v in full.items():
         if k.startswith("decoder_blocks_2."):

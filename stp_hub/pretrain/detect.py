@@ -71,8 +71,9 @@ def _detect_source(path: str) -> str:
     )
 
 
-def build_dataset(spec: Union[PathLike, Sequence[PathLike]], *, source: Optional[str] = None,
-                  **kwargs: Any) -> PairDataset:
+def build_dataset(
+    spec: Union[PathLike, Sequence[PathLike]], *, source: Optional[str] = None, **kwargs: Any
+) -> PairDataset:
     """Build the frame-pair dataset that ``spec`` points at.
 
     ``spec`` is a path (a folder of videos, a folder of frame folders, an EgoClip ``.csv``

@@ -56,8 +56,13 @@ def setup_distributed(device: str = "auto") -> DistInfo:
     if not dist.is_initialized():
         dist.init_process_group(backend="nccl" if cuda else "gloo")
         here = True
-    return DistInfo(rank=rank, world_size=world, local_rank=local,
-                    device=torch.device("cuda", local) if cuda else torch.device("cpu"), initialized_here=here)
+    return DistInfo(
+        rank=rank,
+        world_size=world,
+        local_rank=local,
+        device=torch.device("cuda", local) if cuda else torch.device("cpu"),
+        initialized_here=here,
+    )
 
 
 def wrap_ddp(model: torch.nn.Module, dist_info: DistInfo) -> torch.nn.Module:
@@ -67,8 +72,11 @@ def wrap_ddp(model: torch.nn.Module, dist_info: DistInfo) -> torch.nn.Module:
     from torch.nn.parallel import DistributedDataParallel as DDP
 
     # The only buffers are the fixed sin-cos tables: identical everywhere, never synced per step.
-    sync: Dict[str, Any] = ({"forward_sync_buffers": False} if "forward_sync_buffers" in inspect.signature(DDP).parameters
-            else {"broadcast_buffers": False})
+    sync: Dict[str, Any] = (
+        {"forward_sync_buffers": False}
+        if "forward_sync_buffers" in inspect.signature(DDP).parameters
+        else {"broadcast_buffers": False}
+    )
     cuda = dist_info.device.type == "cuda"
     return DDP(model, device_ids=[dist_info.local_rank] if cuda else None, gradient_as_bucket_view=True, **sync)
 
@@ -117,7 +125,7 @@ class PairSampler(DistributedSampler):
 
     def __iter__(self) -> Iterator[Tuple[int, int]]:
         epoch = self.epoch
-        for i in list(super().__iter__())[self.start:]:
+        for i in list(super().__iter__())[self.start :]:
             yield (epoch, int(i))
 
     def __len__(self) -> int:

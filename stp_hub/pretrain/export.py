@@ -43,10 +43,14 @@ def _infer_decoder(sd: Mapping[str, torch.Tensor]) -> DecoderConfig:
     return DecoderConfig(embed_dim=width, depth=depth, num_heads=max(1, width // 32), mlp_ratio=hidden / width)
 
 
-def load_model_from_checkpoint(source: PathLike, *, arch: Optional[ArchConfig] = None,
-                               decoder: Optional[DecoderConfig] = None,
-                               device: Union[str, torch.device, None] = None, **hub: Any
-                               ) -> Tuple[STPPretrainModel, Dict[str, Any]]:
+def load_model_from_checkpoint(
+    source: PathLike,
+    *,
+    arch: Optional[ArchConfig] = None,
+    decoder: Optional[DecoderConfig] = None,
+    device: Union[str, torch.device, None] = None,
+    **hub: Any,
+) -> Tuple[STPPretrainModel, Dict[str, Any]]:
     """An :class:`~stp_hub.pretrain.model.STPPretrainModel` and what is known about its origin.
 
     ``source``: a run directory (its latest checkpoint), a ``stp-pretrain`` checkpoint (its
@@ -67,8 +71,10 @@ def load_model_from_checkpoint(source: PathLike, *, arch: Optional[ArchConfig] =
     if path.is_dir():
         path = ckio.find_checkpoint(path)
     elif not path.exists():
-        raise CheckpointError(f"no checkpoint at {spec}: the path does not exist (expected a run directory, a "
-                              "checkpoint file or a model name)")
+        raise CheckpointError(
+            f"no checkpoint at {spec}: the path does not exist (expected a run directory, a "
+            "checkpoint file or a model name)"
+        )
     obj = ckio.load_checkpoint(path, mmap=True) if path.suffix != ".safetensors" else {}
     if ckio.is_run_checkpoint(obj):
         st, args = obj["stp_pretrain"], dict(obj.get("args") or {})
@@ -79,8 +85,13 @@ def load_model_from_checkpoint(source: PathLike, *, arch: Optional[ArchConfig] =
             opts["loss_weights"] = tuple(opts["loss_weights"])
         model = STPPretrainModel(a, dec, **opts)
         model.load_published_state_dict(obj["model"], where=str(path))
-        info = {"source": str(path), "step": int(st["step"]), "epoch": obj.get("epoch"),
-                "input_size": int(args.get("input_size") or a.img_size), "args": args}
+        info = {
+            "source": str(path),
+            "step": int(st["step"]),
+            "epoch": obj.get("epoch"),
+            "input_size": int(args.get("input_size") or a.img_size),
+            "args": args,
+        }
     else:
         from ..checkpoints import read_checkpoint
         from ..layout import infer_arch
@@ -89,8 +100,13 @@ def load_model_from_checkpoint(source: PathLike, *, arch: Optional[ArchConfig] =
         a = arch or ck.arch or infer_arch(ck.state_dict)
         dec = decoder or _infer_decoder(ck.state_dict)
         model = load_pretrain_model(path, arch=a, decoder=dec)
-        info = {"source": str(path), "step": None, "epoch": ck.metadata.get("epoch"), "input_size": a.img_size,
-                "args": dict(ck.metadata.get("args") or {}) if isinstance(ck.metadata.get("args"), Mapping) else {}}
+        info = {
+            "source": str(path),
+            "step": None,
+            "epoch": ck.metadata.get("epoch"),
+            "input_size": a.img_size,
+            "args": dict(ck.metadata.get("args") or {}) if isinstance(ck.metadata.get("args"), Mapping) else {},
+        }
     if device is not None:
         model.to(device)
     return model.eval(), info
@@ -103,15 +119,25 @@ def _card(name: Optional[str], arch: ArchConfig, info: Mapping[str, Any]) -> str
     step = info.get("step")
     args = info.get("args") or {}
     init = args.get("init") or (f"encoder from {args['init_encoder']}" if args.get("init_encoder") else "scratch")
-    extra = (f"\n## STP pre-training run\n\nExported by `stp-pretrain export` from "
-             f"`{Path(str(info['source'])).name}`" + (f" at step {step}" if step is not None else "")
-             + f". Initialisation: {init}. Encoder: embed_dim={arch.embed_dim}, depth={arch.depth}, "
-             f"heads={arch.num_heads}, patch={arch.patch_size}.\n")
+    extra = (
+        f"\n## STP pre-training run\n\nExported by `stp-pretrain export` from "
+        f"`{Path(str(info['source'])).name}`"
+        + (f" at step {step}" if step is not None else "")
+        + f". Initialisation: {init}. Encoder: embed_dim={arch.embed_dim}, depth={arch.depth}, "
+        f"heads={arch.num_heads}, patch={arch.patch_size}.\n"
+    )
     return render_model_card(name or "stp-custom", base_model=str(info["source"]), extra=extra)
 
 
-def export_encoder(source: PathLike, out_dir: PathLike, *, pth: Optional[PathLike] = None, overwrite: bool = False,
-                   arch: Optional[ArchConfig] = None, decoder: Optional[DecoderConfig] = None) -> Dict[str, Any]:
+def export_encoder(
+    source: PathLike,
+    out_dir: PathLike,
+    *,
+    pth: Optional[PathLike] = None,
+    overwrite: bool = False,
+    arch: Optional[ArchConfig] = None,
+    decoder: Optional[DecoderConfig] = None,
+) -> Dict[str, Any]:
     """Write the encoder of ``source`` (run dir, checkpoint, ...) in stp_hub's format to ``out_dir``.
 
     The data config records the training resolution (``input_size``) with ImageNet
@@ -131,24 +157,40 @@ def export_encoder(source: PathLike, out_dir: PathLike, *, pth: Optional[PathLik
     enc_sd = {k: v.detach().to("cpu", torch.float32) for k, v in model.published_state_dict(encoder_only=True).items()}
     variant = variant_for_arch(a)
     size = int(info["input_size"])
-    data = dataclasses.replace(variant.data, input_size=(size, size)) if variant else DataConfig(input_size=(size, size))
+    data = (
+        dataclasses.replace(variant.data, input_size=(size, size)) if variant else DataConfig(input_size=(size, size))
+    )
     name = variant.name if variant else None
     enc = build_encoder(a, enc_sd, data_config=data, name=name)
-    enc.source_info = {"source": str(info["source"]), "container": "stp-pretrain",
-                       "step": info.get("step"), "epoch": info.get("epoch")}
+    enc.source_info = {
+        "source": str(info["source"]),
+        "container": "stp-pretrain",
+        "step": info.get("step"),
+        "epoch": info.get("epoch"),
+    }
     save_pretrained(enc, out, card=_card(name, a, info))
-    result: Dict[str, Any] = {"out_dir": str(out), "pth": None, "source": str(info["source"]),
-                              "step": info.get("step"), "tensors": len(enc_sd)}
+    result: Dict[str, Any] = {
+        "out_dir": str(out),
+        "pth": None,
+        "source": str(info["source"]),
+        "step": info.get("step"),
+        "tensors": len(enc_sd),
+    }
     if pth is not None:
-        note = (f"STP encoder + spatial and temporal decoders from {Path(str(info['source'])).name}"
-                + (f" at step {info['step']}" if info.get("step") is not None else "") + "; optimizer state stripped")
-        result["pth"] = str(write_published_pth(model, pth, epoch=info.get("epoch") or 0, args=info.get("args") or {},
-                                                note=note))
+        note = (
+            f"STP encoder + spatial and temporal decoders from {Path(str(info['source'])).name}"
+            + (f" at step {info['step']}" if info.get("step") is not None else "")
+            + "; optimizer state stripped"
+        )
+        result["pth"] = str(
+            write_published_pth(model, pth, epoch=info.get("epoch") or 0, args=info.get("args") or {}, note=note)
+        )
     return result
 
 
-def write_published_pth(model: STPPretrainModel, path: PathLike, *, epoch: int = 0,
-                        args: Optional[Mapping[str, Any]] = None, note: str = "") -> Path:
+def write_published_pth(
+    model: STPPretrainModel, path: PathLike, *, epoch: int = 0, args: Optional[Mapping[str, Any]] = None, note: str = ""
+) -> Path:
     """``{'model': published_state_dict(), 'epoch', 'args' (plain dict), 'note'}``, like ``stp_vitb.pth``, atomically.
 
     ``args`` also records the architecture (``embed_dim``, ``depth``, ``num_heads``,
@@ -156,10 +198,22 @@ def write_published_pth(model: STPPretrainModel, path: PathLike, *, epoch: int =
     no top-level architecture keys.
     """
     a, dec = model.arch, model.decoder_config
-    record = {**dict(args or {}), "embed_dim": a.embed_dim, "depth": a.depth, "num_heads": a.num_heads,
-              "patch_size": a.patch_size, "img_size": a.img_size, "decoder_embed_dim": dec.embed_dim,
-              "decoder_depth": dec.depth, "decoder_num_heads": dec.num_heads,
-              "temporal_decoder": model.temporal_decoder}
-    obj = {"model": {k: v.detach().to("cpu", torch.float32, copy=True) for k, v in model.published_state_dict().items()},
-           "epoch": int(epoch), "args": record, "note": note}
+    record = {
+        **dict(args or {}),
+        "embed_dim": a.embed_dim,
+        "depth": a.depth,
+        "num_heads": a.num_heads,
+        "patch_size": a.patch_size,
+        "img_size": a.img_size,
+        "decoder_embed_dim": dec.embed_dim,
+        "decoder_depth": dec.depth,
+        "decoder_num_heads": dec.num_heads,
+        "temporal_decoder": model.temporal_decoder,
+    }
+    obj = {
+        "model": {k: v.detach().to("cpu", torch.float32, copy=True) for k, v in model.published_state_dict().items()},
+        "epoch": int(epoch),
+        "args": record,
+        "note": note,
+    }
     return ckio.atomic_torch_save(obj, Path(path).expanduser())

@@ -22,8 +22,7 @@ from .model import STPPretrainModel, _arch_hint
 __all__ = ["load_pretrain_model"]
 
 PathLike = Union[str, "os.PathLike[str]"]
-_OVERRIDES = ("decoder", "mask_ratio_current", "mask_ratio_future", "loss_weights", "norm_pix_loss",
-              "temporal_decoder")
+_OVERRIDES = ("decoder", "mask_ratio_current", "mask_ratio_future", "loss_weights", "norm_pix_loss", "temporal_decoder")
 
 
 def _resolve_arch(arch: Union[str, ArchConfig]) -> Tuple[ArchConfig, Optional[DecoderConfig]]:
@@ -32,15 +31,24 @@ def _resolve_arch(arch: Union[str, ArchConfig]) -> Tuple[ArchConfig, Optional[De
     if isinstance(arch, str):
         v = get_variant(arch)
         return v.arch, v.decoder
-    raise InvalidInputTypeError(f"arch must be a registry name (e.g. 'vit-b16') or an ArchConfig, got {type(arch).__name__}")
+    raise InvalidInputTypeError(
+        f"arch must be a registry name (e.g. 'vit-b16') or an ArchConfig, got {type(arch).__name__}"
+    )
 
 
-def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str, ArchConfig] = "vit-b16",
-                        init_encoder: Union[PathLike, Mapping[str, torch.Tensor], None] = None,
-                        device: Union[str, torch.device, None] = None, revision: Optional[str] = None,
-                        repo_id: Optional[str] = None, cache_dir: Optional[PathLike] = None,
-                        local_files_only: Optional[bool] = None, token: Union[str, bool, None] = None,
-                        **overrides: Any) -> STPPretrainModel:
+def load_pretrain_model(
+    source: Union[PathLike, None] = None,
+    *,
+    arch: Union[str, ArchConfig] = "vit-b16",
+    init_encoder: Union[PathLike, Mapping[str, torch.Tensor], None] = None,
+    device: Union[str, torch.device, None] = None,
+    revision: Optional[str] = None,
+    repo_id: Optional[str] = None,
+    cache_dir: Optional[PathLike] = None,
+    local_files_only: Optional[bool] = None,
+    token: Union[str, bool, None] = None,
+    **overrides: Any,
+) -> STPPretrainModel:
     """Build an :class:`STPPretrainModel`, from published weights or freshly initialised.
 
     Args:
@@ -59,10 +67,14 @@ def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str
     """
     unknown = sorted(set(overrides) - set(_OVERRIDES))
     if unknown:
-        raise InvalidInputTypeError(f"load_pretrain_model got unknown options {unknown}; known: {', '.join(_OVERRIDES)}")
+        raise InvalidInputTypeError(
+            f"load_pretrain_model got unknown options {unknown}; known: {', '.join(_OVERRIDES)}"
+        )
     if source is not None and init_encoder is not None:
-        raise InvalidInputError("pass either source= (encoder + decoders from one file) or init_encoder= (encoder only, "
-                         "fresh decoders), not both")
+        raise InvalidInputError(
+            "pass either source= (encoder + decoders from one file) or init_encoder= (encoder only, "
+            "fresh decoders), not both"
+        )
     ckpt: Optional[Checkpoint] = None
     info: Dict[str, Any] = {"source": None}
     src = parse_source(source) if source is not None else None  # a bad spec fails here, clearly
@@ -71,25 +83,30 @@ def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str
         variant = get_variant(src.name)
         arch_cfg, dec_default = variant.arch, variant.decoder
         try:
-            published = dataclasses.replace(resolve_source(variant, repo_id=repo_id or src.repo_id,
-                                                           revision=revision), filenames=(FULL_FILE,))
+            published = dataclasses.replace(
+                resolve_source(variant, repo_id=repo_id or src.repo_id, revision=revision), filenames=(FULL_FILE,)
+            )
         except NoPretrainedWeightsError:
             raise NoPretrainedWeightsError(
                 f"{src.name!r} has no published pre-training weights. Start from scratch with "
-                f"load_pretrain_model(None, arch={src.name!r}), or from an encoder with init_encoder=PATH.") from None
+                f"load_pretrain_model(None, arch={src.name!r}), or from an encoder with init_encoder=PATH."
+            ) from None
         from ..hub import fetch_published, use_verified
 
         hub_opts: Dict[str, Any] = {"cache_dir": cache_dir, "local_files_only": local_files_only, "token": token}
-        rf = fetch_published(published, what=f"the pre-training weights (encoder + decoders) of {src.name!r}",
-                             **hub_opts)
+        rf = fetch_published(
+            published, what=f"the pre-training weights (encoder + decoders) of {src.name!r}", **hub_opts
+        )
         rf, ckpt = use_verified(rf, lambda f: (f, read_checkpoint(f.path)), **hub_opts)
         info = {"source": rf.describe(), "identity": rf.identity, "file": str(rf.path)}
     else:
         arch_cfg, dec_default = _resolve_arch(arch)
         if isinstance(src, HubRepoSource):
-            raise CheckpointError(f"{src} is a hub repo in stp_hub's format, which holds the encoder only; "
-                                  "pre-training needs both decoders: pass a file that has them (stp_vitb.pth, a "
-                                  "training checkpoint), or the encoder alone with init_encoder=...")
+            raise CheckpointError(
+                f"{src} is a hub repo in stp_hub's format, which holds the encoder only; "
+                "pre-training needs both decoders: pass a file that has them (stp_vitb.pth, a "
+                "training checkpoint), or the encoder alone with init_encoder=..."
+            )
         if src is not None:
             ckpt = read_checkpoint(src.path)
             info = {"source": str(src.path)}
@@ -101,7 +118,8 @@ def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str
                 f"{ckpt.path} holds only the encoder (container '{ckpt.container}', {len(ckpt.state_dict)} tensors): "
                 "the spatial and temporal decoders are missing, so it cannot resume STP pre-training. Use a file "
                 f"with decoders ({FULL_FILE} or the training checkpoint), or start fresh decoders on these encoder "
-                f"weights with load_pretrain_model(None, init_encoder={str(ckpt.path)!r}).")
+                f"weights with load_pretrain_model(None, init_encoder={str(ckpt.path)!r})."
+            )
         if overrides.get("temporal_decoder", "self-cross") == "self-cross":
             try:
                 check_full_layout(ckpt, arch_cfg, decoder)
@@ -116,8 +134,10 @@ def load_pretrain_model(source: Union[PathLike, None] = None, *, arch: Union[str
         else:
             enc_src = parse_source(init_encoder)
             if not isinstance(enc_src, (FileSource, FolderSource)):
-                raise InvalidInputError(f"init_encoder= takes a local checkpoint file or folder, got {enc_src}; for the "
-                                 "published weights use load_pretrain_model('vit-b16') (encoder + decoders)")
+                raise InvalidInputError(
+                    f"init_encoder= takes a local checkpoint file or folder, got {enc_src}; for the "
+                    "published weights use load_pretrain_model('vit-b16') (encoder + decoders)"
+                )
             enc_ckpt = read_checkpoint(enc_src.path)
             where, sd = str(enc_ckpt.path), enc_ckpt.state_dict
         model.load_encoder_state_dict(sd, where=where)

@@ -24,13 +24,15 @@ NORM_PIX_EPS = 1e-6
 def num_kept(num_patches: int, ratio: float) -> int:
     """``int(L * (1 - ratio))``, MAE's rule: 49 of 196 at 0.75, 9 of 196 at 0.95."""
     if not 0.0 < float(ratio) < 1.0:
-        raise InvalidInputError(f"mask ratio must be in (0, 1) so that some patches are removed and the loss is "
-                         f"defined, got {ratio}")
+        raise InvalidInputError(
+            f"mask ratio must be in (0, 1) so that some patches are removed and the loss is defined, got {ratio}"
+        )
     return int(num_patches * (1 - ratio))
 
 
-def random_masking(x: torch.Tensor, ratio: float,
-                   noise: torch.Tensor) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+def random_masking(
+    x: torch.Tensor, ratio: float, noise: torch.Tensor
+) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
     """MAE's per-sample random masking, driven by the given noise.
 
     The ``keep = int(L * (1 - ratio))`` patches with the *smallest* noise are kept, in
@@ -49,8 +51,9 @@ def random_masking(x: torch.Tensor, ratio: float,
         raise InvalidInputError(f"random_masking expects tokens of shape (N, L, D), got {tuple(x.shape)}")
     n, length, d = x.shape
     if tuple(noise.shape) != (n, length):
-        raise InvalidInputError(f"noise must have shape (N, L) = {(n, length)} (one value per patch), "
-                         f"got {tuple(noise.shape)}")
+        raise InvalidInputError(
+            f"noise must have shape (N, L) = {(n, length)} (one value per patch), got {tuple(noise.shape)}"
+        )
     keep = num_kept(length, ratio)
     noise = noise.to(x.device)
     ids_shuffle = torch.argsort(noise, dim=1)
@@ -104,8 +107,14 @@ def pixel_target(imgs: torch.Tensor, p: int = 16, norm_pix: bool = True) -> torc
     return t
 
 
-def masked_mse(pred: torch.Tensor, target_imgs: torch.Tensor, mask: torch.Tensor, p: int = 16,
-               norm_pix: bool = True, target: Optional[torch.Tensor] = None) -> torch.Tensor:
+def masked_mse(
+    pred: torch.Tensor,
+    target_imgs: torch.Tensor,
+    mask: torch.Tensor,
+    p: int = 16,
+    norm_pix: bool = True,
+    target: Optional[torch.Tensor] = None,
+) -> torch.Tensor:
     """MAE's ``forward_loss``: per-patch MSE averaged over the *removed* patches only.
 
     Args:
@@ -120,8 +129,10 @@ def masked_mse(pred: torch.Tensor, target_imgs: torch.Tensor, mask: torch.Tensor
     if target is None:
         target = pixel_target(target_imgs, p, norm_pix)
     if pred.shape != target.shape:
-        raise InvalidInputError(f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ: the images "
-                         f"must be the ones the encoder saw, at patch size {p}")
+        raise InvalidInputError(
+            f"prediction {tuple(pred.shape)} and target {tuple(target.shape)} differ: the images "
+            f"must be the ones the encoder saw, at patch size {p}"
+        )
     if mask.shape != pred.shape[:2]:
         raise InvalidInputError(f"mask must have shape (N, L) = {tuple(pred.shape[:2])}, got {tuple(mask.shape)}")
     per_patch = ((pred.float() - target) ** 2).mean(dim=-1)
@@ -131,8 +142,9 @@ def masked_mse(pred: torch.Tensor, target_imgs: torch.Tensor, mask: torch.Tensor
     return (per_patch * mask).sum() / mask.sum()
 
 
-def mask_noise(seed: int, epoch: int, positions: Sequence[int], num_patches: int,
-               device: Union[str, torch.device, None] = None) -> Tuple[torch.Tensor, torch.Tensor]:
+def mask_noise(
+    seed: int, epoch: int, positions: Sequence[int], num_patches: int, device: Union[str, torch.device, None] = None
+) -> Tuple[torch.Tensor, torch.Tensor]:
     """Masking noise ``(noise_current, noise_future)``, each ``(N, L)``, for the given samples.
 
     Sample ``n``'s rows depend only on ``(seed, epoch, positions[n])`` (its position in the

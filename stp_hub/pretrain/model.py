@@ -59,8 +59,15 @@ logger = logging.getLogger(__name__)
 # load_pretrain_model lives in .loading (it imports this module); the old import path still works.
 __getattr__, __dir__ = lazy_attributes(__name__, {"load_pretrain_model": "stp_hub.pretrain.loading"}, globals())
 
-__all__ = ["STPOutput", "STPPretrainModel", "CrossAttention", "SelfCrossBlock",  # noqa: F822 -- lazy, see above
-           "load_pretrain_model", "joint_self_layout", "TEMPORAL_DECODERS"]
+__all__ = [
+    "STPOutput",
+    "STPPretrainModel",
+    "CrossAttention",
+    "SelfCrossBlock",
+    "load_pretrain_model",  # noqa: F822 -- lazy, see above
+    "joint_self_layout",
+    "TEMPORAL_DECODERS",
+]
 
 #: ``"self-cross"``: the paper's temporal decoder (published weights); ``"joint-self"``: the ablation.
 TEMPORAL_DECODERS: Tuple[str, ...] = ("self-cross", "joint-self")
@@ -99,14 +106,23 @@ class STPPretrainModel(nn.Module):
         temporal_decoder: ``"self-cross"`` (the paper's, published weights) or ``"joint-self"``.
     """
 
-    def __init__(self, arch: ArchConfig = ArchConfig(), decoder: DecoderConfig = DecoderConfig(), *,
-                 mask_ratio_current: float = 0.75, mask_ratio_future: float = 0.95,
-                 loss_weights: Sequence[float] = (1.0, 1.0), norm_pix_loss: bool = True,
-                 temporal_decoder: str = "self-cross") -> None:
+    def __init__(
+        self,
+        arch: ArchConfig = ArchConfig(),
+        decoder: DecoderConfig = DecoderConfig(),
+        *,
+        mask_ratio_current: float = 0.75,
+        mask_ratio_future: float = 0.95,
+        loss_weights: Sequence[float] = (1.0, 1.0),
+        norm_pix_loss: bool = True,
+        temporal_decoder: str = "self-cross",
+    ) -> None:
         super().__init__()
         if not isinstance(arch, ArchConfig) or not isinstance(decoder, DecoderConfig):
-            raise InvalidInputTypeError("arch must be an ArchConfig and decoder a DecoderConfig "
-                            f"(got {type(arch).__name__}, {type(decoder).__name__})")
+            raise InvalidInputTypeError(
+                "arch must be an ArchConfig and decoder a DecoderConfig "
+                f"(got {type(arch).__name__}, {type(decoder).__name__})"
+            )
         if temporal_decoder not in TEMPORAL_DECODERS:
             raise InvalidInputError(f"temporal_decoder must be one of {TEMPORAL_DECODERS}, got {temporal_decoder!r}")
         for _name, r in (("mask_ratio_current", mask_ratio_current), ("mask_ratio_future", mask_ratio_future)):
@@ -115,8 +131,10 @@ class STPPretrainModel(nn.Module):
         if len(weights) != 2:
             raise InvalidInputError(f"loss_weights must be (w_current, w_future), got {loss_weights!r}")
         if decoder.embed_dim % 4 or decoder.embed_dim % decoder.num_heads:
-            raise InvalidInputError(f"decoder embed_dim {decoder.embed_dim} must be divisible by 4 (sin-cos table) and "
-                             f"by num_heads {decoder.num_heads}")
+            raise InvalidInputError(
+                f"decoder embed_dim {decoder.embed_dim} must be divisible by 4 (sin-cos table) and "
+                f"by num_heads {decoder.num_heads}"
+            )
         self.arch, self.decoder_config = arch, decoder
         self.mask_ratio_current, self.mask_ratio_future = float(mask_ratio_current), float(mask_ratio_future)
         self.loss_weights = weights
@@ -137,16 +155,19 @@ class STPPretrainModel(nn.Module):
         self.register_buffer("decoder_pos_embed", sincos_pos_table(*arch.grid_size, e))
         self.decoder_blocks_1 = nn.ModuleList(
             Block(e, decoder.num_heads, decoder.mlp_ratio, qkv_bias=True, norm_layer=norm_layer)
-            for _ in range(decoder.depth))
+            for _ in range(decoder.depth)
+        )
         if temporal_decoder == "self-cross":
             self.decoder_blocks_2 = nn.ModuleList(
-                SelfCrossBlock(e, decoder.num_heads, decoder.mlp_ratio, norm_layer) for _ in range(decoder.depth))
+                SelfCrossBlock(e, decoder.num_heads, decoder.mlp_ratio, norm_layer) for _ in range(decoder.depth)
+            )
         else:
             self.decoder_blocks_2 = nn.ModuleList(
                 Block(e, decoder.num_heads, decoder.mlp_ratio, qkv_bias=True, norm_layer=norm_layer)
-                for _ in range(decoder.depth))
+                for _ in range(decoder.depth)
+            )
         self.decoder_norm = norm_layer(e)
-        pix = arch.patch_size ** 2 * 3
+        pix = arch.patch_size**2 * 3
         self.decoder_pred_1 = nn.Linear(e, pix)
         self.decoder_pred_2 = nn.Linear(e, pix)
         self._dec_pos_tables = PosTableCache(e, arch.grid_size)  # the encoder's cache, for the decoder's table
@@ -172,9 +193,11 @@ class STPPretrainModel(nn.Module):
         return self.mask_token.device
 
     def extra_repr(self) -> str:
-        return (f"mask_ratio_current={self.mask_ratio_current}, mask_ratio_future={self.mask_ratio_future}, "
-                f"loss_weights={self.loss_weights}, norm_pix_loss={self.norm_pix_loss}, "
-                f"temporal_decoder={self.temporal_decoder!r}")
+        return (
+            f"mask_ratio_current={self.mask_ratio_current}, mask_ratio_future={self.mask_ratio_future}, "
+            f"loss_weights={self.loss_weights}, norm_pix_loss={self.norm_pix_loss}, "
+            f"temporal_decoder={self.temporal_decoder!r}"
+        )
 
     def set_grad_checkpointing(self, enable: bool = True) -> "STPPretrainModel":
         """Recompute every encoder and decoder block in backward (less memory, ~30 % slower)."""
@@ -188,8 +211,11 @@ class STPPretrainModel(nn.Module):
         Biases, LayerNorm weights (every 1-D tensor), the [CLS] and mask tokens. The
         position tables are buffers, so they are neither optimised nor decayed.
         """
-        return {n for n, p in self.named_parameters()
-                if p.ndim <= 1 or n.endswith(".bias") or n in ("encoder.cls_token", "mask_token")}
+        return {
+            n
+            for n, p in self.named_parameters()
+            if p.ndim <= 1 or n.endswith(".bias") or n in ("encoder.cls_token", "mask_token")
+        }
 
     def param_groups(self, weight_decay: float) -> List[Dict[str, Any]]:
         """Two AdamW groups (decayed, not decayed) of the trainable parameters, MAE-style
@@ -214,8 +240,13 @@ class STPPretrainModel(nn.Module):
         # Like the encoder's table: keep the exact float32 formula whatever the weights' dtype
         # (it is cast per forward), so a bf16 model still saves the published table.
         new = self._buffers.get("decoder_pos_embed")
-        if (table is not None and new is not None and table.dtype == torch.float32
-                and new.dtype != torch.float32 and new.is_floating_point()):
+        if (
+            table is not None
+            and new is not None
+            and table.dtype == torch.float32
+            and new.dtype != torch.float32
+            and new.is_floating_point()
+        ):
             self._buffers["decoder_pos_embed"] = table.to(new.device)
         return out
 
@@ -228,8 +259,9 @@ class STPPretrainModel(nn.Module):
     def _grid(self, imgs: torch.Tensor) -> Tuple[int, int]:
         return imgs.shape[-2] // self.patch_size, imgs.shape[-1] // self.patch_size
 
-    def forward_encoder(self, imgs: torch.Tensor, ratio: float, noise: Optional[torch.Tensor] = None
-                        ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def forward_encoder(
+        self, imgs: torch.Tensor, ratio: float, noise: Optional[torch.Tensor] = None
+    ) -> Tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """MAE's masked encoder on the core ViT: embed, + sin-cos table, mask, [CLS], blocks, norm.
 
         Returns ``(latent (N, 1+keep, D), mask (N, L), ids_restore (N, L))``.
@@ -258,8 +290,9 @@ class STPPretrainModel(nn.Module):
         body = torch.gather(body, 1, ids_restore.unsqueeze(-1).expand(n, length, e))
         return torch.cat([x[:, :1], body], dim=1)
 
-    def forward_spatial_decoder(self, latent: torch.Tensor, ids_restore: torch.Tensor,
-                                grid: Tuple[int, int]) -> torch.Tensor:
+    def forward_spatial_decoder(
+        self, latent: torch.Tensor, ids_restore: torch.Tensor, grid: Tuple[int, int]
+    ) -> torch.Tensor:
         """Reconstruct the current frame: ``(N, L, p*p*3)`` (the [CLS] row dropped)."""
         x = self._unshuffle(self.decoder_embed_1(latent), ids_restore)
         x = x + self._decoder_pos(*grid, x.dtype, x.device)
@@ -267,8 +300,13 @@ class STPPretrainModel(nn.Module):
             x = self._run(blk, x)
         return self.decoder_pred_1(self.decoder_norm(x))[:, 1:]
 
-    def forward_temporal_decoder(self, latent_future: torch.Tensor, ids_restore_future: torch.Tensor,
-                                 latent_current: torch.Tensor, grid: Tuple[int, int]) -> torch.Tensor:
+    def forward_temporal_decoder(
+        self,
+        latent_future: torch.Tensor,
+        ids_restore_future: torch.Tensor,
+        latent_current: torch.Tensor,
+        grid: Tuple[int, int],
+    ) -> torch.Tensor:
         """Reconstruct the future frame conditioned on the current frame: ``(N, L, p*p*3)``.
 
         ``ctx = decoder_embed_2(latent_current)`` (incl. [CLS], no decoder position table:
@@ -284,7 +322,7 @@ class STPPretrainModel(nn.Module):
             y = torch.cat([ctx, x], dim=1)
             for blk in self.decoder_blocks_2:
                 y = self._run(blk, y)
-            x = y[:, ctx.shape[1]:]
+            x = y[:, ctx.shape[1] :]
         return self.decoder_pred_2(self.decoder_norm(x))[:, 1:]
 
     def _check_pair(self, current: torch.Tensor, future: Optional[torch.Tensor]) -> Tuple[torch.Tensor, ...]:
@@ -293,13 +331,21 @@ class STPPretrainModel(nn.Module):
             return (current,)
         future = self.encoder.check_input(future)
         if current.shape != future.shape:
-            raise InvalidInputError(f"current {tuple(current.shape)} and future {tuple(future.shape)} frames must have "
-                             "the same shape: both come from one clip and share one crop")
+            raise InvalidInputError(
+                f"current {tuple(current.shape)} and future {tuple(future.shape)} frames must have "
+                "the same shape: both come from one clip and share one crop"
+            )
         return current, future
 
     # ------------------------------------------------------------------ forwards
-    def forward(self, current: torch.Tensor, future: torch.Tensor, *, noise_current: Optional[torch.Tensor] = None,
-                noise_future: Optional[torch.Tensor] = None) -> STPOutput:
+    def forward(
+        self,
+        current: torch.Tensor,
+        future: torch.Tensor,
+        *,
+        noise_current: Optional[torch.Tensor] = None,
+        noise_future: Optional[torch.Tensor] = None,
+    ) -> STPOutput:
         """One STP step on a batch of normalised frame pairs ``(N, 3, H, W)`` (H, W multiples of 16).
 
         ``noise_*``: ``(N, L)`` masking scores (MAE semantics: the smallest are kept); drawn
@@ -315,8 +361,15 @@ class STPPretrainModel(nn.Module):
         loss_c = masked_mse(pred_c, current, mask_c, p, self.norm_pix_loss)
         loss_f = masked_mse(pred_f, future, mask_f, p, self.norm_pix_loss)
         w_c, w_f = self.loss_weights
-        return STPOutput(loss=w_c * loss_c + w_f * loss_f, loss_current=loss_c, pred_current=pred_c,
-                         mask_current=mask_c, loss_future=loss_f, pred_future=pred_f, mask_future=mask_f)
+        return STPOutput(
+            loss=w_c * loss_c + w_f * loss_f,
+            loss_current=loss_c,
+            pred_current=pred_c,
+            mask_current=mask_c,
+            loss_future=loss_f,
+            pred_future=pred_f,
+            mask_future=mask_f,
+        )
 
     def forward_mae(self, current: torch.Tensor, noise: Optional[torch.Tensor] = None) -> STPOutput:
         """The spatial branch alone (plain MAE on one frame): the "MAE-only" baseline.
@@ -355,8 +408,9 @@ class STPPretrainModel(nn.Module):
         sd = self.state_dict()
         return {k: sd[self._module_key(k)] for k in self.expected_layout(encoder_only)}
 
-    def load_published_state_dict(self, state_dict: Mapping[str, torch.Tensor], strict: bool = True,
-                                  where: str = "the state dict") -> Tuple[List[str], List[str]]:
+    def load_published_state_dict(
+        self, state_dict: Mapping[str, torch.Tensor], strict: bool = True, where: str = "the state dict"
+    ) -> Tuple[List[str], List[str]]:
         """Load weights in the published layout (``module.``/``_orig_mod.`` prefixes are dropped).
 
         Mis-shaped keys are always an error; with ``strict`` so are missing and unexpected
@@ -370,13 +424,15 @@ class STPPretrainModel(nn.Module):
             raise CheckpointError(
                 f"{where} holds only the encoder ({len(sd)} tensors, no decoder_* or mask_token): the two "
                 "pre-training decoders are missing. To pre-train from these encoder weights with fresh "
-                "decoders use load_pretrain_model(None, init_encoder=PATH) or model.load_encoder_state_dict(sd).")
+                "decoders use load_pretrain_model(None, init_encoder=PATH) or model.load_encoder_state_dict(sd)."
+            )
         if self.temporal_decoder == "joint-self" and any(".cross_attn." in k for k in sd):
             raise CheckpointError(
                 f"{where} holds the published self-cross temporal decoder (decoder_blocks_2.N.cross_attn.*), "
                 "which a temporal_decoder='joint-self' model cannot load: its decoder_blocks_2.N are plain "
                 "blocks (norm1, attn.qkv, attn.proj, norm2, mlp). Start the joint-self model from the encoder "
-                "only: load_pretrain_model(None, init_encoder=PATH, temporal_decoder='joint-self').")
+                "only: load_pretrain_model(None, init_encoder=PATH, temporal_decoder='joint-self')."
+            )
         missing, unexpected, bad = layout_problems(sd, expected)
         if bad or (strict and (missing or unexpected)):
             a, e = self.arch, self.decoder_config
@@ -384,7 +440,8 @@ class STPPretrainModel(nn.Module):
                 f"{where} does not match the STP pre-training layout of this model (encoder embed_dim="
                 f"{a.embed_dim}, depth={a.depth}, patch={a.patch_size}; decoders embed_dim={e.embed_dim}, "
                 f"depth={e.depth}; temporal_decoder={self.temporal_decoder!r}): "
-                f"{describe_problems(missing, unexpected, bad)}.{_arch_hint(sd, a, e)}")
+                f"{describe_problems(missing, unexpected, bad)}.{_arch_hint(sd, a, e)}"
+            )
         for key, dim in (("pos_embed", None), ("decoder_pos_embed", self.decoder_config.embed_dim)):
             if key in sd:
                 check_pos_embed(sd[key], self.arch, where=where, key=key, dim=dim)
@@ -412,18 +469,23 @@ class STPPretrainModel(nn.Module):
                 f"{where} does not match a ViT encoder with embed_dim={a.embed_dim}, depth={a.depth}, "
                 f"patch={a.patch_size}: {describe_problems(missing, unexpected, bad)}. init_encoder= expects "
                 "MAE's or timm's ViT key layout (cls_token, patch_embed.proj.*, blocks.N.*, norm.*); pass "
-                f"arch=... if the checkpoint is another size.{_arch_hint(sd, a)}")
+                f"arch=... if the checkpoint is another size.{_arch_hint(sd, a)}"
+            )
         if ignored:
             logger.info("%s: ignoring %d keys that are not the encoder (e.g. %s)", where, len(ignored), ignored[0])
         table = self.encoder.pos_embed
         if pos is None:
-            warnings.warn(f"{where} has no pos_embed; using STP's fixed 2-D sin-cos table", UserWarning,
-                          stacklevel=3)
-        elif tuple(pos.shape) != tuple(table.shape) or not torch.allclose(pos.detach().float().cpu(),
-                                                                          table.detach().float().cpu(), atol=1e-5):
-            warnings.warn(f"{where}: its pos_embed {tuple(pos.shape)} is not the fixed 2-D sin-cos table "
-                          f"{tuple(table.shape)} (learned or for another grid); it is replaced by the fixed table, "
-                          "which STP never trains", UserWarning, stacklevel=3)
+            warnings.warn(f"{where} has no pos_embed; using STP's fixed 2-D sin-cos table", UserWarning, stacklevel=3)
+        elif tuple(pos.shape) != tuple(table.shape) or not torch.allclose(
+            pos.detach().float().cpu(), table.detach().float().cpu(), atol=1e-5
+        ):
+            warnings.warn(
+                f"{where}: its pos_embed {tuple(pos.shape)} is not the fixed 2-D sin-cos table "
+                f"{tuple(table.shape)} (learned or for another grid); it is replaced by the fixed table, "
+                "which STP never trains",
+                UserWarning,
+                stacklevel=3,
+            )
         self.encoder.load_state_dict({**enc, "pos_embed": table}, strict=True)
 
 

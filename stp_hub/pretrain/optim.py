@@ -17,8 +17,16 @@ from torch import nn
 from ..errors import InvalidInputError
 from ..optim import param_groups as _param_groups
 
-__all__ = ["absolute_lr", "cosine_lr", "param_groups", "build_optimizer", "set_lr", "PAPER_BETAS",
-           "PAPER_WEIGHT_DECAY", "PAPER_BLR"]
+__all__ = [
+    "absolute_lr",
+    "cosine_lr",
+    "param_groups",
+    "build_optimizer",
+    "set_lr",
+    "PAPER_BETAS",
+    "PAPER_WEIGHT_DECAY",
+    "PAPER_BLR",
+]
 
 PAPER_BLR = 1.5e-4
 PAPER_WEIGHT_DECAY = 0.05
@@ -67,8 +75,13 @@ def param_groups(model: nn.Module, weight_decay: float) -> List[Dict[str, Any]]:
     return _param_groups(model, weight_decay, torch_names=True, decay_first=True)
 
 
-def build_optimizer(model: nn.Module, lr: float, weight_decay: float = PAPER_WEIGHT_DECAY,
-                    betas: Sequence[float] = PAPER_BETAS, eps: float = 1e-8) -> torch.optim.AdamW:
+def build_optimizer(
+    model: nn.Module,
+    lr: float,
+    weight_decay: float = PAPER_WEIGHT_DECAY,
+    betas: Sequence[float] = PAPER_BETAS,
+    eps: float = 1e-8,
+) -> torch.optim.AdamW:
     """AdamW over :func:`param_groups` (fused kernel where available). ``lr`` is the peak rate; the
     schedule sets it per step."""
     b1, b2 = (float(b) for b in betas)

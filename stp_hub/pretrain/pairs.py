@@ -67,12 +67,21 @@ class PairDataset(Dataset):
     ``set_epoch``, but a sampler that yields ``(epoch, i)`` reaches them.
     """
 
-    def __init__(self, *, size: int = 224, augment: bool = True,
-                 interval: Optional[int] = None, sampling: Optional[FrameSampling] = None,
-                 scale: Tuple[float, float] = (0.8, 1.0),
-                 ratio: Tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0), hflip_p: float = 0.5,
-                 seed: int = 0, max_retries: int = 10,
-                 mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> None:
+    def __init__(
+        self,
+        *,
+        size: int = 224,
+        augment: bool = True,
+        interval: Optional[int] = None,
+        sampling: Optional[FrameSampling] = None,
+        scale: Tuple[float, float] = (0.8, 1.0),
+        ratio: Tuple[float, float] = (3.0 / 4.0, 4.0 / 3.0),
+        hflip_p: float = 0.5,
+        seed: int = 0,
+        max_retries: int = 10,
+        mean: Sequence[float] = IMAGENET_MEAN,
+        std: Sequence[float] = IMAGENET_STD,
+    ) -> None:
         if max_retries < 0:
             raise InvalidInputError(f"max_retries must be >= 0, got {max_retries}.")
         self.sampling = (sampling or DEFAULT_SAMPLING).with_interval(interval)
@@ -197,7 +206,7 @@ class PairDataset(Dataset):
                     first_error = exc
                 tried.append(idx)
                 continue
-            tgen = torch.Generator().manual_seed(int(rng.integers(2 ** 63 - 1)))
+            tgen = torch.Generator().manual_seed(int(rng.integers(2**63 - 1)))
             out = self.transform(torch.from_numpy(frames).permute(0, 3, 1, 2), tgen)
             return {
                 "current": out[0],
@@ -212,4 +221,3 @@ class PairDataset(Dataset):
             f"dataset at {self.location} seems unreadable; first error: "
             f"{type(first_error).__name__}: {first_error}"
         ) from first_error
-

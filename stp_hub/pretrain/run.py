@@ -23,9 +23,18 @@ from .config import ConfigError, TrainConfig, resolve_arch
 
 logger = logging.getLogger("stp_hub.pretrain")
 
-__all__ = ["RunDirectory", "load_run_checkpoint", "config_for_resume", "check_resume", "write_run_checkpoint",
-           "run_checkpoint", "restore_run_state", "resolved_settings",
-           "LOG_NAME", "RUN_CONFIG_NAME"]
+__all__ = [
+    "RunDirectory",
+    "load_run_checkpoint",
+    "config_for_resume",
+    "check_resume",
+    "write_run_checkpoint",
+    "run_checkpoint",
+    "restore_run_state",
+    "resolved_settings",
+    "LOG_NAME",
+    "RUN_CONFIG_NAME",
+]
 
 LOG_NAME = "log.jsonl"
 RUN_CONFIG_NAME = "run_config.json"
@@ -33,9 +42,27 @@ RUN_CONFIG_NAME = "run_config.json"
 #: Options whose change makes a resumed run a different run: refused.
 _STRUCTURAL = ("arch", "decoder", "temporal_decoder", "batch_size", "accum_iter", "world_size", "seed")
 #: Options whose change alters the loss trajectory: allowed on resume, with a warning.
-_TRAJECTORY = ("epochs", "warmup_epochs", "blr", "lr", "min_lr", "weight_decay", "betas", "clip_grad",
-               "mask_ratio_current", "mask_ratio_future", "loss_weights", "norm_pix_loss", "interval",
-               "sampling", "input_size", "precision", "augment", "data", "data_kind")
+_TRAJECTORY = (
+    "epochs",
+    "warmup_epochs",
+    "blr",
+    "lr",
+    "min_lr",
+    "weight_decay",
+    "betas",
+    "clip_grad",
+    "mask_ratio_current",
+    "mask_ratio_future",
+    "loss_weights",
+    "norm_pix_loss",
+    "interval",
+    "sampling",
+    "input_size",
+    "precision",
+    "augment",
+    "data",
+    "data_kind",
+)
 
 
 # ---------------------------------------------------------------------------- resuming
@@ -48,8 +75,11 @@ def load_run_checkpoint(resume: Union[str, "os.PathLike[str]"], *, mmap: bool = 
     except STPHubError as e:
         raise ConfigError(str(e)) from None
     if not ckio.is_run_checkpoint(obj):
-        raise ConfigError(f"{path} is not a stp-pretrain checkpoint (no resume state); to start from its weights "
-                          "set init=PATH instead of resume", ("init", "resume"))
+        raise ConfigError(
+            f"{path} is not a stp-pretrain checkpoint (no resume state); to start from its weights "
+            "set init=PATH instead of resume",
+            ("init", "resume"),
+        )
     try:  # a diverged run's weights would resume into NaN losses
         check_finite(obj["model"], path)
     except STPHubError as e:
@@ -71,9 +101,13 @@ def config_for_resume(resume: Union[str, "os.PathLike[str]"], **given: Any) -> T
     return cfg
 
 
-def resolved_settings(cfg: TrainConfig, world: int, batch_size: Optional[int] = None,
-                      arch: Optional[Mapping[str, Any]] = None,
-                      decoder: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+def resolved_settings(
+    cfg: TrainConfig,
+    world: int,
+    batch_size: Optional[int] = None,
+    arch: Optional[Mapping[str, Any]] = None,
+    decoder: Optional[Mapping[str, Any]] = None,
+) -> Dict[str, Any]:
     """``cfg`` with what it resolves to (architecture, decoder, processes, per-process batch), for
     comparing a resumed run with the run it continues."""
     d = cfg.to_dict()
@@ -94,12 +128,18 @@ def check_resume(path: Path, mine: Mapping[str, Any], theirs: Mapping[str, Any],
     hard = [k for k in _STRUCTURAL if mine.get(k) != theirs.get(k)]
     if hard:
         diffs = "; ".join(f"{k}: checkpoint {theirs.get(k)!r}, now {mine.get(k)!r}" for k in hard)
-        raise ConfigError(f"cannot resume {path}: {diffs}. Resume with the run's own settings (omit those "
-                          "options, they are read from the checkpoint) or start a new run", hard)
+        raise ConfigError(
+            f"cannot resume {path}: {diffs}. Resume with the run's own settings (omit those "
+            "options, they are read from the checkpoint) or start a new run",
+            hard,
+        )
     soft = [k for k in _TRAJECTORY if mine.get(k) != theirs.get(k)]
     if soft and warn:
-        logger.warning("resuming %s with changed %s: the loss trajectory will differ from the original run",
-                       path, ", ".join(f"{k} ({theirs.get(k)!r} -> {mine.get(k)!r})" for k in soft))
+        logger.warning(
+            "resuming %s with changed %s: the loss trajectory will differ from the original run",
+            path,
+            ", ".join(f"{k} ({theirs.get(k)!r} -> {mine.get(k)!r})" for k in soft),
+        )
 
 
 def write_run_checkpoint(run_dir: Path, obj: Mapping[str, Any], step: int, keep_last: Optional[int]) -> Path:
@@ -116,20 +156,31 @@ def run_checkpoint(trainer: Any, step: int, rngs: List[Any]) -> Dict[str, Any]:
     the published layout, optimizer, scaler, config (``args``), and the resume state (``stp_pretrain``)."""
     cfg = trainer.cfg
     epoch, k = divmod(step, trainer.steps_per_epoch)
-    args = {**cfg.to_dict(), "resume": None, "world_size": trainer.dist.world_size,
-            "effective_batch": cfg.effective_batch}
+    args = {
+        **cfg.to_dict(),
+        "resume": None,
+        "world_size": trainer.dist.world_size,
+        "effective_batch": cfg.effective_batch,
+    }
     return {
         "model": {n: t.detach().to("cpu", copy=True) for n, t in trainer.model.published_state_dict().items()},
         "optimizer": trainer.optimizer.state_dict(),
         "scaler": trainer.scaler.state_dict(),
         "epoch": int(epoch),
         "args": args,
-        "embed_dim": trainer.arch.embed_dim, "depth": trainer.arch.depth, "num_heads": trainer.arch.num_heads,
+        "embed_dim": trainer.arch.embed_dim,
+        "depth": trainer.arch.depth,
+        "num_heads": trainer.arch.num_heads,
         "patch_size": trainer.arch.patch_size,
         "stp_pretrain": {
-            "format_version": ckio.FORMAT_VERSION, "step": int(step), "epoch": int(epoch),
-            "step_in_epoch": int(k), "samples_seen": int(step * trainer.effective_batch),
-            "epoch_n_failed": int(trainer.epoch_failed), "rng": rngs, **trainer._meta_common(),
+            "format_version": ckio.FORMAT_VERSION,
+            "step": int(step),
+            "epoch": int(epoch),
+            "step_in_epoch": int(k),
+            "samples_seen": int(step * trainer.effective_batch),
+            "epoch_n_failed": int(trainer.epoch_failed),
+            "rng": rngs,
+            **trainer._meta_common(),
         },
     }
 
@@ -147,15 +198,27 @@ def restore_run_state(trainer: Any, obj: Mapping[str, Any]) -> None:
     if len(rngs) == trainer.dist.world_size:
         ckio.restore_rng_state(rngs[trainer.dist.rank], trainer.device)
     elif trainer.dist.is_main:
-        logger.warning("the checkpoint holds RNG states of %d processes, this run has %d; RNG states not "
-                       "restored", len(rngs), trainer.dist.world_size)
+        logger.warning(
+            "the checkpoint holds RNG states of %d processes, this run has %d; RNG states not restored",
+            len(rngs),
+            trainer.dist.world_size,
+        )
     if int(state.get("steps_per_epoch", trainer.steps_per_epoch)) != trainer.steps_per_epoch and trainer.dist.is_main:
-        logger.warning("the epoch length changed (%s -> %s steps; different data?): the data position is "
-                       "re-derived from the global step", state.get("steps_per_epoch"), trainer.steps_per_epoch)
+        logger.warning(
+            "the epoch length changed (%s -> %s steps; different data?): the data position is "
+            "re-derived from the global step",
+            state.get("steps_per_epoch"),
+            trainer.steps_per_epoch,
+        )
     if trainer.dist.is_main:
-        logger.info("resumed from %s at step %d (epoch %d, step %d of %d in the epoch)", trainer.resume_path,
-                    trainer.start_step, trainer.start_step // trainer.steps_per_epoch,
-                    trainer.start_step % trainer.steps_per_epoch, trainer.steps_per_epoch)
+        logger.info(
+            "resumed from %s at step %d (epoch %d, step %d of %d in the epoch)",
+            trainer.resume_path,
+            trainer.start_step,
+            trainer.start_step // trainer.steps_per_epoch,
+            trainer.start_step % trainer.steps_per_epoch,
+            trainer.steps_per_epoch,
+        )
 
 
 # ---------------------------------------------------------------------------- the directory
@@ -181,8 +244,11 @@ class RunDirectory:
         if run.exists() and not run.is_dir():
             raise ConfigError(f"out {run} exists and is not a directory", ("out",))
         if not self.resume and run.is_dir() and (ckio.list_checkpoints(run) or (run / ckio.LAST_NAME).exists()):
-            raise ConfigError(f"out {run} already holds checkpoints of a run; continue it with resume={run} or "
-                              "choose a new directory", ("out", "resume"))
+            raise ConfigError(
+                f"out {run} already holds checkpoints of a run; continue it with resume={run} or "
+                "choose a new directory",
+                ("out", "resume"),
+            )
         run.mkdir(parents=True, exist_ok=True)
         removed = remove_stale_temp_files(run)
         if removed:
@@ -207,8 +273,9 @@ class RunDirectory:
                 from torch.utils.tensorboard import SummaryWriter
             except ImportError:
                 if self.tensorboard:
-                    raise ConfigError("tensorboard needs the tensorboard package: pip install tensorboard",
-                                      ("tensorboard",)) from None
+                    raise ConfigError(
+                        "tensorboard needs the tensorboard package: pip install tensorboard", ("tensorboard",)
+                    ) from None
             else:
                 self._tb = SummaryWriter(str(run / "tensorboard"), purge_step=self.start_step + 1)
 

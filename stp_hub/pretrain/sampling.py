@@ -126,8 +126,9 @@ def _randint(rng: RNG, low: int, high: int) -> int:
 DEFAULT_SAMPLING = FrameSampling()
 
 
-def sample_pair(length: int, interval: Optional[int] = None, rng: RNG = None, *,
-                sampling: Optional[FrameSampling] = None) -> Tuple[int, int]:
+def sample_pair(
+    length: int, interval: Optional[int] = None, rng: RNG = None, *, sampling: Optional[FrameSampling] = None
+) -> Tuple[int, int]:
     """``(start, future)`` frame indices for a clip of ``length`` frames.
 
     ``interval`` defaults to ``sampling.interval`` (16 with the default
@@ -139,8 +140,9 @@ def sample_pair(length: int, interval: Optional[int] = None, rng: RNG = None, *,
     return rules.sample(length, rng)
 
 
-def check_clip_lengths(lengths: Iterable[int], sampling: Optional[FrameSampling] = None,
-                       where: str = "the dataset") -> None:
+def check_clip_lengths(
+    lengths: Iterable[int], sampling: Optional[FrameSampling] = None, where: str = "the dataset"
+) -> None:
     """Validate a whole dataset's clip lengths up-front, before hours of training.
 
     Raises ``ValueError`` when no clip can be sampled (all shorter than 2 frames) or when
@@ -169,7 +171,10 @@ def check_clip_lengths(lengths: Iterable[int], sampling: Optional[FrameSampling]
             "every clip of %s has <= %d frames, so the short-clip rule (which ignores the "
             "interval) picks every pair and interval=%d is never used; for an exact interval "
             "use FrameSampling.fixed(%d).",
-            where, rules.long_clip_min, rules.interval, rules.interval,
+            where,
+            rules.long_clip_min,
+            rules.interval,
+            rules.interval,
         )
     n_short = int(np.sum(lens < 2))
     if n_short:

@@ -21,8 +21,15 @@ from .pairs import PairDataset
 from .sampling import check_clip_lengths
 from .video import VIDEO_EXTENSIONS, ClipReadError, VideoReaderPool
 
-__all__ = ["VideoFolderDataset", "FrameFolderDataset", "EgoClipDataset", "DemoEpisodeDataset",
-           "IMAGE_EXTENSIONS", "VIDEO_EXTENSIONS", "EPISODE_EXTENSIONS"]
+__all__ = [
+    "VideoFolderDataset",
+    "FrameFolderDataset",
+    "EgoClipDataset",
+    "DemoEpisodeDataset",
+    "IMAGE_EXTENSIONS",
+    "VIDEO_EXTENSIONS",
+    "EPISODE_EXTENSIONS",
+]
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -54,9 +61,16 @@ class VideoFolderDataset(PairDataset):
     folders. ``max_open`` containers are kept open per worker.
     """
 
-    def __init__(self, root: PathLike, *, extensions: Sequence[str] = VIDEO_EXTENSIONS,
-                 max_open: int = 4, decode_threads: int = 1, validate: bool = True,
-                 **kwargs: Any) -> None:
+    def __init__(
+        self,
+        root: PathLike,
+        *,
+        extensions: Sequence[str] = VIDEO_EXTENSIONS,
+        max_open: int = 4,
+        decode_threads: int = 1,
+        validate: bool = True,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(**kwargs)
         self.root = os.fspath(root)
         if os.path.isfile(self.root):
@@ -67,8 +81,7 @@ class VideoFolderDataset(PairDataset):
             raise MissingFileError(f"no such video file or folder: {self.root}")
         if not self.files:
             raise MissingFileError(
-                f"no video files ({' '.join(extensions)}) under {self.root}; point root at the "
-                "folder that holds them."
+                f"no video files ({' '.join(extensions)}) under {self.root}; point root at the folder that holds them."
             )
         self.pool = VideoReaderPool(max_open=max_open, decode_threads=decode_threads)
         if validate:
@@ -98,8 +111,9 @@ class FrameFolderDataset(PairDataset):
     no sub-directories holding images; ``root`` itself counts when it holds frames directly.
     """
 
-    def __init__(self, root: PathLike, *, extensions: Sequence[str] = IMAGE_EXTENSIONS,
-                 validate: bool = True, **kwargs: Any) -> None:
+    def __init__(
+        self, root: PathLike, *, extensions: Sequence[str] = IMAGE_EXTENSIONS, validate: bool = True, **kwargs: Any
+    ) -> None:
         super().__init__(**kwargs)
         self.root = os.fspath(root)
         if not os.path.isdir(self.root):
@@ -107,8 +121,9 @@ class FrameFolderDataset(PairDataset):
         self.clips: List[Tuple[str, List[str]]] = []
         for dirpath, dirnames, filenames in os.walk(self.root, followlinks=True):
             dirnames.sort()
-            frames = sorted((f for f in filenames if _has_ext(f, extensions) and not f.startswith(".")),
-                            key=natural_key)
+            frames = sorted(
+                (f for f in filenames if _has_ext(f, extensions) and not f.startswith(".")), key=natural_key
+            )
             if frames:
                 self.clips.append((dirpath, frames))
         self.clips.sort(key=lambda c: natural_key(os.path.relpath(c[0], self.root)))
@@ -159,9 +174,16 @@ class EgoClipDataset(PairDataset):
 
     REQUIRED_COLUMNS = ("video_uid", "narration_source", "narration_ind", "clip_text", "length")
 
-    def __init__(self, manifest_csv: PathLike, root: Optional[PathLike] = None, *,
-                 frame_index_base: Optional[int] = None, image_ext: str = ".png",
-                 validate: bool = True, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        manifest_csv: PathLike,
+        root: Optional[PathLike] = None,
+        *,
+        frame_index_base: Optional[int] = None,
+        image_ext: str = ".png",
+        validate: bool = True,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(**kwargs)
         self.manifest = os.fspath(manifest_csv)
         self.root = os.fspath(root) if root is not None else os.path.dirname(os.path.abspath(self.manifest))
@@ -189,11 +211,11 @@ class EgoClipDataset(PairDataset):
                     length = int(float(row["length"]))
                 except (TypeError, ValueError):
                     raise InvalidInputError(
-                        f"{self.manifest}, line {row_no}: length {row['length']!r} is not a "
-                        "number of frames."
+                        f"{self.manifest}, line {row_no}: length {row['length']!r} is not a number of frames."
                     ) from None
                 clip_dir = os.path.join(
-                    self.root, row["video_uid"].strip(),
+                    self.root,
+                    row["video_uid"].strip(),
                     f"{row['narration_source'].strip()}_{row['narration_ind'].strip()}_clip",
                 )
                 self.dirs.append(clip_dir)
@@ -254,8 +276,14 @@ class DemoEpisodeDataset(PairDataset):
 
     DEFAULT_KEYS = ("images", "frames", "obs")  # "frames"/"obs": deprecated fall-backs
 
-    def __init__(self, paths_or_dir: Union[PathLike, Sequence[PathLike]], *,
-                 key: Optional[str] = None, validate: bool = True, **kwargs: Any) -> None:
+    def __init__(
+        self,
+        paths_or_dir: Union[PathLike, Sequence[PathLike]],
+        *,
+        key: Optional[str] = None,
+        validate: bool = True,
+        **kwargs: Any,
+    ) -> None:
         super().__init__(**kwargs)
         self.key = key
         if isinstance(paths_or_dir, (str, os.PathLike)):

@@ -39,8 +39,7 @@ def _reflect(x: np.ndarray, lo: float, hi: float) -> np.ndarray:
     return lo + np.where(y > span, 2.0 * span - y, y)
 
 
-def shape_tracks(T: int, H: int, W: int, seed: int = 0,
-                 n_shapes: Optional[int] = None) -> List[Dict[str, Any]]:
+def shape_tracks(T: int, H: int, W: int, seed: int = 0, n_shapes: Optional[int] = None) -> List[Dict[str, Any]]:
     """The shapes of an episode and their top-left positions per frame.
 
     Returns one dict per shape with ``kind`` ("square" or "disc"), ``size`` (pixels),
@@ -67,18 +66,19 @@ def shape_tracks(T: int, H: int, W: int, seed: int = 0,
             [_reflect(p0[0] + v[0] * t, 0.0, H - size), _reflect(p0[1] + v[1] * t, 0.0, W - size)],
             axis=1,
         )
-        tracks.append({
-            "kind": "square" if rng.random() < 0.5 else "disc",
-            "size": size,
-            "color": _PALETTE[colors[j]].copy(),
-            "velocity": v,
-            "yx": yx,
-        })
+        tracks.append(
+            {
+                "kind": "square" if rng.random() < 0.5 else "disc",
+                "size": size,
+                "color": _PALETTE[colors[j]].copy(),
+                "velocity": v,
+                "yx": yx,
+            }
+        )
     return tracks
 
 
-def make_moving_shapes_episode(T: int, H: int, W: int, seed: int = 0,
-                               n_shapes: Optional[int] = None) -> np.ndarray:
+def make_moving_shapes_episode(T: int, H: int, W: int, seed: int = 0, n_shapes: Optional[int] = None) -> np.ndarray:
     """A (T, H, W, 3) uint8 episode of 1-3 shapes moving at constant velocity.
 
     Deterministic in ``seed``; shapes bounce off the walls and are drawn in order (later
@@ -96,11 +96,11 @@ def make_moving_shapes_episode(T: int, H: int, W: int, seed: int = 0,
         for t in range(T):
             y0, x0 = int(yx[t, 0]), int(yx[t, 1])
             if tr["kind"] == "square":
-                frames[t, y0:y0 + size, x0:x0 + size] = color
+                frames[t, y0 : y0 + size, x0 : x0 + size] = color
             else:
-                ys, xs = yy[y0:y0 + size, x0:x0 + size], xx[y0:y0 + size, x0:x0 + size]
+                ys, xs = yy[y0 : y0 + size, x0 : x0 + size], xx[y0 : y0 + size, x0 : x0 + size]
                 mask = (ys - (y0 + r)) ** 2 + (xs - (x0 + r)) ** 2 <= (r + 0.5) ** 2
-                frames[t, y0:y0 + size, x0:x0 + size][mask] = color
+                frames[t, y0 : y0 + size, x0 : x0 + size][mask] = color
     return frames
 
 
@@ -120,10 +120,19 @@ def _pick_codec(codec: Optional[str]) -> str:
     )
 
 
-def make_moving_shapes_video(path: Union[str, "os.PathLike[str]"], n_frames: int,
-                             size: Tuple[int, int] = (48, 64), seed: int = 0, fps: int = 30,
-                             *, n_shapes: Optional[int] = None, codec: Optional[str] = None,
-                             bframes: int = 2, gop: int = 12, crf: int = 12) -> str:
+def make_moving_shapes_video(
+    path: Union[str, "os.PathLike[str]"],
+    n_frames: int,
+    size: Tuple[int, int] = (48, 64),
+    seed: int = 0,
+    fps: int = 30,
+    *,
+    n_shapes: Optional[int] = None,
+    codec: Optional[str] = None,
+    bframes: int = 2,
+    gop: int = 12,
+    crf: int = 12,
+) -> str:
     """Write :func:`make_moving_shapes_episode` as a video file and return its path.
 
     ``size`` is (H, W) and must be even (yuv420p). The container follows the file ending

@@ -108,8 +108,16 @@ class Trainer:
         except ConfigError:
             self.close()
             raise
-        except (FileNotFoundError, NotADirectoryError, CheckpointError, UnknownModelError, NoPretrainedWeightsError,
-                WeightsUnavailableError, DatasetUnreadableError, ValueError) as e:
+        except (
+            FileNotFoundError,
+            NotADirectoryError,
+            CheckpointError,
+            UnknownModelError,
+            NoPretrainedWeightsError,
+            WeightsUnavailableError,
+            DatasetUnreadableError,
+            ValueError,
+        ) as e:
             self.close()
             raise ConfigError(" ".join(str(e).split()) or type(e).__name__) from e
         self._ready = True
@@ -121,13 +129,17 @@ class Trainer:
         self.dist = d = setup_distributed(cfg.device)
         self.device = d.device
         if cfg.precision == "fp16" and self.device.type != "cuda":
-            raise ConfigError("precision fp16 needs a CUDA GPU (it uses a GradScaler); on CPU use bf16 or fp32",
-                              ("precision",))
+            raise ConfigError(
+                "precision fp16 needs a CUDA GPU (it uses a GradScaler); on CPU use bf16 or fp32", ("precision",)
+            )
         self.arch, self.decoder = resolve_arch(cfg.arch, cfg.decoder, cfg.input_size)
         p = self.arch.patch_size
         if cfg.input_size % p:
-            raise ConfigError(f"input_size {cfg.input_size} is not a multiple of the patch size {p}; use e.g. "
-                              f"{max(p, round(cfg.input_size / p) * p)}", ("input_size",))
+            raise ConfigError(
+                f"input_size {cfg.input_size} is not a multiple of the patch size {p}; use e.g. "
+                f"{max(p, round(cfg.input_size / p) * p)}",
+                ("input_size",),
+            )
         self.num_patches = (cfg.input_size // p) ** 2
         self._resolve_batch()
         self.peak_lr = float(cfg.lr) if cfg.lr is not None else absolute_lr(cfg.blr, self.effective_batch)
@@ -152,14 +164,18 @@ class Trainer:
         if cfg.effective_batch is not None:
             per = cfg.accum_iter * w
             if cfg.effective_batch % per:
-                raise ConfigError(f"effective_batch {cfg.effective_batch} is not divisible by accum_iter x "
-                                  f"processes = {cfg.accum_iter} x {w} = {per}; choose a multiple of {per}",
-                                  ("effective_batch", "accum_iter"))
+                raise ConfigError(
+                    f"effective_batch {cfg.effective_batch} is not divisible by accum_iter x "
+                    f"processes = {cfg.accum_iter} x {w} = {per}; choose a multiple of {per}",
+                    ("effective_batch", "accum_iter"),
+                )
             b = cfg.effective_batch // per
             if cfg.batch_size is not None and cfg.batch_size != b:
-                raise ConfigError(f"batch_size {cfg.batch_size} contradicts effective_batch {cfg.effective_batch} "
-                                  f"(= {b} per process x {cfg.accum_iter} accumulation x {w} processes); set one",
-                                  ("batch_size", "effective_batch"))
+                raise ConfigError(
+                    f"batch_size {cfg.batch_size} contradicts effective_batch {cfg.effective_batch} "
+                    f"(= {b} per process x {cfg.accum_iter} accumulation x {w} processes); set one",
+                    ("batch_size", "effective_batch"),
+                )
             self.batch_size = b
         else:
             self.batch_size = cfg.batch_size or TrainConfig.DEFAULT_BATCH
@@ -176,35 +192,56 @@ class Trainer:
         path = tail if sep and head in DATA_KINDS else data  # "video:PATH" names the kind
         if not os.path.exists(os.path.expanduser(path)):
             raise ConfigError(f"data {data}: no such file or folder", ("data",))
-        sampling = FrameSampling.fixed(cfg.interval) if cfg.sampling == "fixed" else FrameSampling(interval=cfg.interval)
-        kwargs: Dict[str, Any] = {"size": cfg.input_size, "augment": cfg.augment, "sampling": sampling,
-                                  "seed": cfg.seed}
+        sampling = (
+            FrameSampling.fixed(cfg.interval) if cfg.sampling == "fixed" else FrameSampling(interval=cfg.interval)
+        )
+        kwargs: Dict[str, Any] = {
+            "size": cfg.input_size,
+            "augment": cfg.augment,
+            "sampling": sampling,
+            "seed": cfg.seed,
+        }
         if cfg.data_root:
             kwargs["root"] = cfg.data_root
-        self.dataset = build_dataset(os.path.expanduser(data), source=None if cfg.data_kind == "auto" else cfg.data_kind,
-                                     **kwargs)
+        self.dataset = build_dataset(
+            os.path.expanduser(data), source=None if cfg.data_kind == "auto" else cfg.data_kind, **kwargs
+        )
         n = len(self.dataset)
         self.sampler = PairSampler(self.dataset, d.world_size, d.rank, seed=cfg.seed)
         per_rank = self.sampler.num_samples
         need = self.batch_size * cfg.accum_iter
         if per_rank < need:
             where = f" over {d.world_size} processes" if d.distributed else ""
-            raise ConfigError(f"the batch ({self.batch_size} per process x {cfg.accum_iter} accumulation = {need} "
-                              f"clips) is larger than the {per_rank} clips each process gets from the dataset of {n} "
-                              f"clips{where}; lower batch_size / accum_iter or add data", ("batch_size", "accum_iter"))
+            raise ConfigError(
+                f"the batch ({self.batch_size} per process x {cfg.accum_iter} accumulation = {need} "
+                f"clips) is larger than the {per_rank} clips each process gets from the dataset of {n} "
+                f"clips{where}; lower batch_size / accum_iter or add data",
+                ("batch_size", "accum_iter"),
+            )
         self.micro_per_epoch = per_rank // self.batch_size
         self.steps_per_epoch = self.micro_per_epoch // cfg.accum_iter
         self.total_steps = self.steps_per_epoch * cfg.epochs
         g = torch.Generator().manual_seed(cfg.seed)
-        self.loader = DataLoader(self.dataset, batch_size=self.batch_size, sampler=self.sampler, drop_last=True,
-                                 num_workers=cfg.num_workers, pin_memory=self.device.type == "cuda",
-                                 persistent_workers=cfg.num_workers > 0, generator=g)
+        self.loader = DataLoader(
+            self.dataset,
+            batch_size=self.batch_size,
+            sampler=self.sampler,
+            drop_last=True,
+            num_workers=cfg.num_workers,
+            pin_memory=self.device.type == "cuda",
+            persistent_workers=cfg.num_workers > 0,
+            generator=g,
+        )
 
     def _model_options(self) -> Dict[str, Any]:
         cfg = self.cfg
-        return {"mask_ratio_current": cfg.mask_ratio_current, "mask_ratio_future": cfg.mask_ratio_future,
-                "loss_weights": tuple(cfg.loss_weights), "norm_pix_loss": cfg.norm_pix_loss,
-                "temporal_decoder": cfg.temporal_decoder}
+        return {
+            "mask_ratio_current": cfg.mask_ratio_current,
+            "mask_ratio_future": cfg.mask_ratio_future,
+            "loss_weights": tuple(cfg.loss_weights),
+            "norm_pix_loss": cfg.norm_pix_loss,
+            "temporal_decoder": cfg.temporal_decoder,
+        }
 
     def _build_model(self) -> "torch.nn.Module":
         from .loading import load_pretrain_model
@@ -220,14 +257,20 @@ class Trainer:
             if is_registered(cfg.init):
                 v = get_variant(cfg.init)
                 if (v.arch, v.decoder) != (self.arch, self.decoder):
-                    raise ConfigError(f"init {cfg.init} brings its own architecture; set arch {cfg.init} (or "
-                                      "leave arch and decoder unset)", ("init", "arch", "decoder"))
+                    raise ConfigError(
+                        f"init {cfg.init} brings its own architecture; set arch {cfg.init} (or "
+                        "leave arch and decoder unset)",
+                        ("init", "arch", "decoder"),
+                    )
                 model = load_pretrain_model(cfg.init, **hub, **opts)
             else:
                 path = os.path.expanduser(cfg.init)
                 if not os.path.exists(path):
-                    raise ConfigError(f"init {cfg.init}: no such checkpoint file (or unknown model name; known: "
-                                      f"{', '.join(list_models(pretrained=True))})", ("init",))
+                    raise ConfigError(
+                        f"init {cfg.init}: no such checkpoint file (or unknown model name; known: "
+                        f"{', '.join(list_models(pretrained=True))})",
+                        ("init",),
+                    )
                 model = load_pretrain_model(path, arch=self.arch, decoder=self.decoder, **opts)
         elif cfg.init_encoder is not None:
             path = os.path.expanduser(cfg.init_encoder)
@@ -247,14 +290,20 @@ class Trainer:
         state = obj["stp_pretrain"]
         old = TrainConfig.from_dict(obj.get("args") or {})
         mine = self._resolved(self.cfg, self.dist.world_size)
-        theirs = self._resolved(old, int(state.get("world_size", 1)), arch=state.get("arch"),
-                                decoder=state.get("decoder"))
+        theirs = self._resolved(
+            old, int(state.get("world_size", 1)), arch=state.get("arch"), decoder=state.get("decoder")
+        )
         check_resume(path, mine, theirs, warn=self.dist.is_main)
         self.resume_path = path
         return obj
 
-    def _resolved(self, cfg: TrainConfig, world: int, arch: Optional[Mapping[str, Any]] = None,
-                  decoder: Optional[Mapping[str, Any]] = None) -> Dict[str, Any]:
+    def _resolved(
+        self,
+        cfg: TrainConfig,
+        world: int,
+        arch: Optional[Mapping[str, Any]] = None,
+        decoder: Optional[Mapping[str, Any]] = None,
+    ) -> Dict[str, Any]:
         return resolved_settings(cfg, world, self.batch_size if cfg is self.cfg else None, arch, decoder)
 
     def _restore(self, obj: Mapping[str, Any]) -> None:
@@ -262,16 +311,23 @@ class Trainer:
 
     # ------------------------------------------------------------------ run directory and logs
     def _open_run_dir(self) -> None:
-        self.rundir = RunDirectory(self.run_dir, resume=bool(self.cfg.resume), start_step=self.start_step,
-                                   tensorboard=self.cfg.tensorboard)
+        self.rundir = RunDirectory(
+            self.run_dir, resume=bool(self.cfg.resume), start_step=self.start_step, tensorboard=self.cfg.tensorboard
+        )
         self.rundir.open({**self.cfg.to_dict(), "resolved": self._meta_common()})
 
     def _meta_common(self) -> Dict[str, Any]:
-        return {"arch": self.arch.to_dict(), "decoder": dataclasses.asdict(self.decoder),
-                "world_size": self.dist.world_size, "batch_size": self.batch_size,
-                "effective_batch": self.effective_batch, "lr": self.peak_lr,
-                "steps_per_epoch": self.steps_per_epoch, "total_steps": self.total_steps,
-                "model_options": {**self._model_options(), "loss_weights": list(self.cfg.loss_weights)}}
+        return {
+            "arch": self.arch.to_dict(),
+            "decoder": dataclasses.asdict(self.decoder),
+            "world_size": self.dist.world_size,
+            "batch_size": self.batch_size,
+            "effective_batch": self.effective_batch,
+            "lr": self.peak_lr,
+            "steps_per_epoch": self.steps_per_epoch,
+            "total_steps": self.total_steps,
+            "model_options": {**self._model_options(), "loss_weights": list(self.cfg.loss_weights)},
+        }
 
     def _write_log(self, record: Dict[str, Any]) -> None:
         if self.rundir is not None:
@@ -293,8 +349,7 @@ class Trainer:
         w, r = self.dist.world_size, self.dist.rank
         return [(first + j) * w + r for j in range(n)]
 
-    def accumulate(self, micro_batches: Sequence[Mapping[str, Any]], epoch: int,
-                   step_in_epoch: int) -> torch.Tensor:
+    def accumulate(self, micro_batches: Sequence[Mapping[str, Any]], epoch: int, step_in_epoch: int) -> torch.Tensor:
         """Forward + backward of one optimizer step's micro-batches; gradients are left in ``.grad``.
 
         Each micro-batch loss is divided by the number of micro-batches (MAE's convention), and
@@ -306,17 +361,23 @@ class Trainer:
         for j, batch in enumerate(micro_batches):
             cur = batch["current"].to(self.device, non_blocking=True)
             fut = batch["future"].to(self.device, non_blocking=True)
-            nc, nf = mask_noise(self.cfg.seed, epoch, self.positions(step_in_epoch, j, cur.shape[0]),
-                                self.num_patches, self.device)
+            nc, nf = mask_noise(
+                self.cfg.seed, epoch, self.positions(step_in_epoch, j, cur.shape[0]), self.num_patches, self.device
+            )
             sync = j == k - 1 or not self.dist.distributed
-            with (contextlib.nullcontext() if sync else self.net.no_sync()):  # type: ignore[operator]
+            with contextlib.nullcontext() if sync else self.net.no_sync():  # type: ignore[operator]
                 with self.autocast():
                     out = self.net(cur, fut, noise_current=nc, noise_future=nf)
                 loss = out.loss.float() / k
                 self.scaler.scale(loss).backward()
-            sums += torch.stack([out.loss.detach().float(), out.loss_current.detach().float(),
-                                 out.loss_future.detach().float(),
-                                 torch.as_tensor(batch["n_failed"]).sum().to(self.device, torch.float32)])
+            sums += torch.stack(
+                [
+                    out.loss.detach().float(),
+                    out.loss_current.detach().float(),
+                    out.loss_future.detach().float(),
+                    torch.as_tensor(batch["n_failed"]).sum().to(self.device, torch.float32),
+                ]
+            )
         sums[:3] /= k
         return sums
 
@@ -338,8 +399,9 @@ class Trainer:
         w = self.dist.world_size
         loss, lc, lf = loss / w, lc / w, lf / w
         if not math.isfinite(loss):
-            raise FloatingPointError(f"the loss is {loss} at step {step + 1}; lower --blr, add --clip-grad 1.0, or "
-                                     "use --precision fp32")
+            raise FloatingPointError(
+                f"the loss is {loss} at step {step + 1}; lower --blr, add --clip-grad 1.0, or use --precision fp32"
+            )
         return {"loss": loss, "loss_current": lc, "loss_future": lf, "lr": lr, "n_failed": int(failed)}
 
     # ------------------------------------------------------------------ checkpoints
@@ -374,14 +436,31 @@ class Trainer:
         step = self.start_step
         t_start = time.perf_counter()
         if d.is_main:
-            logger.info("training %s on %d clips: %d steps/epoch x %d epochs, effective batch %d (%d x %d x %d), "
-                        "peak lr %.3g, %s, %s", self.cfg.arch, len(self.dataset), spe, cfg.epochs,
-                        self.effective_batch, self.batch_size, accum, d.world_size, self.peak_lr, cfg.precision,
-                        self.device)
+            logger.info(
+                "training %s on %d clips: %d steps/epoch x %d epochs, effective batch %d (%d x %d x %d), "
+                "peak lr %.3g, %s, %s",
+                self.cfg.arch,
+                len(self.dataset),
+                spe,
+                cfg.epochs,
+                self.effective_batch,
+                self.batch_size,
+                accum,
+                d.world_size,
+                self.peak_lr,
+                cfg.precision,
+                self.device,
+            )
         from tqdm.auto import tqdm
 
-        bar = tqdm(total=stop, initial=min(step, stop), desc="stp-pretrain", unit="step", dynamic_ncols=True,
-                   disable=not (d.is_main and cfg.progress))
+        bar = tqdm(
+            total=stop,
+            initial=min(step, stop),
+            desc="stp-pretrain",
+            unit="step",
+            dynamic_ncols=True,
+            disable=not (d.is_main and cfg.progress),
+        )
         window_t, window_steps, window_failed = time.perf_counter(), 0, 0
         window_sums = np.zeros(3)
         done_pairs = 0
@@ -408,10 +487,16 @@ class Trainer:
                     if step % cfg.log_every == 0 or step == stop or k == spe - 1:
                         now = time.perf_counter()
                         avg = window_sums / window_steps
-                        rec = {"step": step, "epoch": round(step / spe, 6), "lr": m["lr"], "loss": float(avg[0]),
-                               "loss_current": float(avg[1]), "loss_future": float(avg[2]),
-                               "pairs_per_s": round(window_steps * self.effective_batch / max(now - window_t, 1e-9), 3),
-                               "n_failed": int(window_failed)}
+                        rec = {
+                            "step": step,
+                            "epoch": round(step / spe, 6),
+                            "lr": m["lr"],
+                            "loss": float(avg[0]),
+                            "loss_current": float(avg[1]),
+                            "loss_future": float(avg[2]),
+                            "pairs_per_s": round(window_steps * self.effective_batch / max(now - window_t, 1e-9), 3),
+                            "n_failed": int(window_failed),
+                        }
                         if d.is_main:
                             self._write_log(rec)
                             bar.set_postfix(loss=f"{rec['loss']:.4f}", lr=f"{m['lr']:.2e}")
@@ -430,14 +515,22 @@ class Trainer:
         if self.last_checkpoint is None and d.is_main and self.start_step >= stop:
             logger.info("nothing to do: the run is already at step %d (stop at %d)", self.start_step, stop)
         return {
-            "run_dir": str(self.run_dir), "start_step": self.start_step, "steps": step, "stop_step": stop,
-            "total_steps": self.total_steps, "steps_per_epoch": spe, "epoch": step / spe,
-            "effective_batch": self.effective_batch, "peak_lr": self.peak_lr,
+            "run_dir": str(self.run_dir),
+            "start_step": self.start_step,
+            "steps": step,
+            "stop_step": stop,
+            "total_steps": self.total_steps,
+            "steps_per_epoch": spe,
+            "epoch": step / spe,
+            "effective_batch": self.effective_batch,
+            "peak_lr": self.peak_lr,
             "loss": self.history[-1]["loss"] if self.history else None,
-            "history": list(self.history), "elapsed_s": elapsed,
+            "history": list(self.history),
+            "elapsed_s": elapsed,
             "pairs_per_s": done_pairs / elapsed if elapsed > 0 and done_pairs else None,
             "last_checkpoint": str(self.run_dir / ckio.LAST_NAME) if (self.run_dir / ckio.LAST_NAME).exists() else None,
-            "log": str(self.run_dir / LOG_NAME), "world_size": d.world_size,
+            "log": str(self.run_dir / LOG_NAME),
+            "world_size": d.world_size,
         }
 
     def _end_epoch(self, epoch: int, step: int) -> None:
@@ -447,8 +540,11 @@ class Trainer:
         rec = {"event": "epoch_end", "epoch": epoch, "step": step, "n_failed": int(self.epoch_failed)}
         self._write_log(rec)
         if self.epoch_failed:
-            logger.warning("epoch %d: %d unreadable item(s) were skipped and replaced (see the warnings above)",
-                           epoch, self.epoch_failed)
+            logger.warning(
+                "epoch %d: %d unreadable item(s) were skipped and replaced (see the warnings above)",
+                epoch,
+                self.epoch_failed,
+            )
         else:
             logger.info("epoch %d done (step %d): no unreadable items", epoch, step)
 

@@ -152,8 +152,7 @@ def _to_rgb(frame: Any) -> np.ndarray:
     return frame.to_ndarray(format="rgb24", threads=1)
 
 
-def _decode(container: Any, stream: Any, index: VideoIndex, wanted: List[int],
-            path: str) -> Dict[int, np.ndarray]:
+def _decode(container: Any, stream: Any, index: VideoIndex, wanted: List[int], path: str) -> Dict[int, np.ndarray]:
     """Decode display-order frames ``wanted`` (sorted, unique) by matching timestamps."""
     out: Dict[int, np.ndarray] = {}
     pts, key_pts = index.pts, index.key_pts
@@ -204,8 +203,9 @@ def _decode(container: Any, stream: Any, index: VideoIndex, wanted: List[int],
     return out
 
 
-def read_video_frames(container: Any, index: VideoIndex, frames: Sequence[int],
-                      path: str = "<video>") -> List[np.ndarray]:
+def read_video_frames(
+    container: Any, index: VideoIndex, frames: Sequence[int], path: str = "<video>"
+) -> List[np.ndarray]:
     """Return display-order frames ``frames`` of ``container`` as uint8 HWC RGB arrays."""
     av = _import_av()
     stream = _video_stream(container, path)

@@ -19,8 +19,7 @@ from ..errors import InvalidInputError
 from ..registry import IMAGENET_MEAN, IMAGENET_STD
 from .masking import NORM_PIX_EPS, patchify, unpatchify
 
-__all__ = ["prediction_panels", "render_prediction_grid", "grid_boxes", "denormalize_prediction",
-           "COLUMNS", "ROWS"]
+__all__ = ["prediction_panels", "render_prediction_grid", "grid_boxes", "denormalize_prediction", "COLUMNS", "ROWS"]
 
 COLUMNS = ("ground truth", "masked", "prediction")
 ROWS = ("current", "future")
@@ -57,10 +56,18 @@ def _as_batch(x: Any, size: Optional[int], mean: Sequence[float], std: Sequence[
 
 
 @torch.no_grad()
-def prediction_panels(model: Any, current: Any, future: Any, *, noise_current: Optional[torch.Tensor] = None,
-                      noise_future: Optional[torch.Tensor] = None, seed: int = 0, size: Optional[int] = None,
-                      mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD
-                      ) -> Dict[str, np.ndarray]:
+def prediction_panels(
+    model: Any,
+    current: Any,
+    future: Any,
+    *,
+    noise_current: Optional[torch.Tensor] = None,
+    noise_future: Optional[torch.Tensor] = None,
+    seed: int = 0,
+    size: Optional[int] = None,
+    mean: Sequence[float] = IMAGENET_MEAN,
+    std: Sequence[float] = IMAGENET_STD,
+) -> Dict[str, np.ndarray]:
     """The six panels as float ``(H, W, 3)`` arrays in [0, 1], keyed ``"<row>/<column>"``.
 
     ``current``/``future``: normalised tensors ``(3, H, W)`` / ``(1, 3, H, W)`` (what the model
@@ -70,7 +77,9 @@ def prediction_panels(model: Any, current: Any, future: Any, *, noise_current: O
     cur = _as_batch(current, size or model.arch.img_size, mean, std)
     fut = _as_batch(future, size or model.arch.img_size, mean, std)
     if cur.shape[0] != 1 or fut.shape != cur.shape:
-        raise InvalidInputError(f"expected one frame pair of equal shape, got {tuple(cur.shape)} and {tuple(fut.shape)}")
+        raise InvalidInputError(
+            f"expected one frame pair of equal shape, got {tuple(cur.shape)} and {tuple(fut.shape)}"
+        )
     p = model.patch_size
     gh, gw = cur.shape[-2] // p, cur.shape[-1] // p
     g = torch.Generator().manual_seed(int(seed))
@@ -88,8 +97,10 @@ def prediction_panels(model: Any, current: Any, future: Any, *, noise_current: O
     m = torch.tensor(mean, dtype=torch.float32).view(1, 3, 1, 1)
     s = torch.tensor(std, dtype=torch.float32).view(1, 3, 1, 1)
     panels: Dict[str, np.ndarray] = {}
-    for row, imgs, pred, mask in (("current", cur, out.pred_current, out.mask_current),
-                                  ("future", fut, out.pred_future, out.mask_future)):
+    for row, imgs, pred, mask in (
+        ("current", cur, out.pred_current, out.mask_current),
+        ("future", fut, out.pred_future, out.mask_future),
+    ):
         imgs = imgs.float().cpu()
         mask = mask.float().cpu()
         rec = unpatchify(denormalize_prediction(pred.float().cpu(), imgs, p, model.norm_pix_loss), p, gh, gw)
@@ -113,10 +124,21 @@ def grid_boxes(height: int, width: int, *, gap: int = 4, header: int = 0) -> Dic
     return boxes
 
 
-def render_prediction_grid(model: Any, current: Any, future: Any, *, noise_current: Optional[torch.Tensor] = None,
-                           noise_future: Optional[torch.Tensor] = None, seed: int = 0, size: Optional[int] = None,
-                           scale: int = 1, gap: int = 4, labels: bool = True,
-                           mean: Sequence[float] = IMAGENET_MEAN, std: Sequence[float] = IMAGENET_STD) -> Any:
+def render_prediction_grid(
+    model: Any,
+    current: Any,
+    future: Any,
+    *,
+    noise_current: Optional[torch.Tensor] = None,
+    noise_future: Optional[torch.Tensor] = None,
+    seed: int = 0,
+    size: Optional[int] = None,
+    scale: int = 1,
+    gap: int = 4,
+    labels: bool = True,
+    mean: Sequence[float] = IMAGENET_MEAN,
+    std: Sequence[float] = IMAGENET_STD,
+) -> Any:
     """A PIL RGB image: 2 rows (current, future) x 3 columns (ground truth, masked, prediction).
 
     ``scale`` enlarges each panel (nearest neighbour, so patches stay sharp); ``labels`` adds
@@ -125,8 +147,17 @@ def render_prediction_grid(model: Any, current: Any, future: Any, *, noise_curre
     """
     from PIL import Image, ImageDraw
 
-    panels = prediction_panels(model, current, future, noise_current=noise_current, noise_future=noise_future,
-                               seed=seed, size=size, mean=mean, std=std)
+    panels = prediction_panels(
+        model,
+        current,
+        future,
+        noise_current=noise_current,
+        noise_future=noise_future,
+        seed=seed,
+        size=size,
+        mean=mean,
+        std=std,
+    )
     h, w = next(iter(panels.values())).shape[:2]
     h, w = h * scale, w * scale
     header = label_height(labels)

@@ -65,8 +65,9 @@ def test_forward_intermediates_nchw_and_nlc(tiny, hw):
     gh, gw = hw[0] // 16, hw[1] // 16
     with torch.no_grad():
         final, maps = enc.forward_intermediates(x, indices=[0, 1], norm=True, output_fmt="NCHW")
-        nlc = enc.forward_intermediates(x, indices=[0, 1], norm=True, output_fmt="NLC", intermediates_only=True,
-                                        return_prefix_tokens=True)
+        nlc = enc.forward_intermediates(
+            x, indices=[0, 1], norm=True, output_fmt="NLC", intermediates_only=True, return_prefix_tokens=True
+        )
         tokens = enc.forward_tokens(x)
     assert [m.shape for m in maps] == [(2, D, gh, gw)] * 2
     assert [t.shape for t, _ in nlc] == [(2, gh * gw, D)] * 2

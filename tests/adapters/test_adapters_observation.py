@@ -119,17 +119,20 @@ def test_all_images_go_through_the_encoder_in_one_call():
 
 
 # ---------------------------------------------------------------------------- shape errors
-@pytest.mark.parametrize("shape, proprio, match", [
-    ((2, 1, 2, 3, 32, 32), (2, 4), r"expected 2 view\(s\) in dim 1 \(views=2\), found 1"),
-    ((2, 2, 3, 3, 32, 32), (2, 4), r"expected 2 frame\(s\) in dim 2 \(frames=2\), found 3"),
-    ((2, 2, 2, 4, 32, 32), (2, 4), r"expected 3 channels \(RGB\) in dim 3, found 4"),
-    ((2, 2, 2, 32, 32, 3), (2, 4), r"channels-last\? use images.permute"),
-    ((2, 3, 32, 32), (2, 4), r"found 4-D shape \(2, 3, 32, 32\).*images\[:, None, None\]"),
-    ((2, 2, 2, 3, 32, 32), (2, 5), r"expected proprio width P = 4, found 5"),
-    ((2, 2, 2, 3, 32, 32), (3, 4), r"batch sizes differ: images/features have B = 2, proprio has 3"),
-    ((2, 2, 2, 3, 32, 32), (8,), r"expected proprio of shape \(B, P\) = \(2, 4\), found \(8,\)"),
-    ((2, 2, 2, 3, 32, 32), None, r"proprio of shape \(B, 4\) is required"),
-])
+@pytest.mark.parametrize(
+    "shape, proprio, match",
+    [
+        ((2, 1, 2, 3, 32, 32), (2, 4), r"expected 2 view\(s\) in dim 1 \(views=2\), found 1"),
+        ((2, 2, 3, 3, 32, 32), (2, 4), r"expected 2 frame\(s\) in dim 2 \(frames=2\), found 3"),
+        ((2, 2, 2, 4, 32, 32), (2, 4), r"expected 3 channels \(RGB\) in dim 3, found 4"),
+        ((2, 2, 2, 32, 32, 3), (2, 4), r"channels-last\? use images.permute"),
+        ((2, 3, 32, 32), (2, 4), r"found 4-D shape \(2, 3, 32, 32\).*images\[:, None, None\]"),
+        ((2, 2, 2, 3, 32, 32), (2, 5), r"expected proprio width P = 4, found 5"),
+        ((2, 2, 2, 3, 32, 32), (3, 4), r"batch sizes differ: images/features have B = 2, proprio has 3"),
+        ((2, 2, 2, 3, 32, 32), (8,), r"expected proprio of shape \(B, P\) = \(2, 4\), found \(8,\)"),
+        ((2, 2, 2, 3, 32, 32), None, r"proprio of shape \(B, 4\) is required"),
+    ],
+)
 def test_shape_mismatches_name_expected_and_found(shape, proprio, match):
     oe = ObservationEncoder(tiny_encoder(), views=2, frames=2, proprio_dim=4)
     x = torch.zeros(shape, dtype=torch.uint8)
@@ -231,10 +234,12 @@ def test_a_generic_frozen_module_is_kept_in_eval_mode():
 
 @pytest.mark.slow
 def test_adapters_package_is_lazy():
-    code = ("import sys, stp_hub.adapters as a; "
-            "assert 'gymnasium' not in sys.modules and 'stp_hub.adapters.cache' not in sys.modules; "
-            "assert {'ObservationEncoder', 'FeatureCache', 'DemoFeatureDataset', 'BatchNormMLP'} <= set(dir(a)); "
-            "a.ObservationEncoder; assert 'stp_hub.adapters.observation' in sys.modules; print('ok')")
+    code = (
+        "import sys, stp_hub.adapters as a; "
+        "assert 'gymnasium' not in sys.modules and 'stp_hub.adapters.cache' not in sys.modules; "
+        "assert {'ObservationEncoder', 'FeatureCache', 'DemoFeatureDataset', 'BatchNormMLP'} <= set(dir(a)); "
+        "a.ObservationEncoder; assert 'stp_hub.adapters.observation' in sys.modules; print('ok')"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"

@@ -24,9 +24,15 @@ def frames(t=T, seed=0):
 
 def full_episode(**over):
     rng = np.random.default_rng(5)
-    kw = dict(images=[frames(seed=1), frames(seed=2)], actions=rng.normal(size=(T, 4)).astype(np.float32),
-              proprio=rng.normal(size=(T, 3)), rewards=rng.normal(size=T), success=np.arange(T) >= 4,
-              meta={"task": "door-open", "seed": 3}, image_keys=("images_top", "images_wrist"))
+    kw = dict(
+        images=[frames(seed=1), frames(seed=2)],
+        actions=rng.normal(size=(T, 4)).astype(np.float32),
+        proprio=rng.normal(size=(T, 3)),
+        rewards=rng.normal(size=T),
+        success=np.arange(T) >= 4,
+        meta={"task": "door-open", "seed": 3},
+        image_keys=("images_top", "images_wrist"),
+    )
     kw.update(over)
     return Episode(**kw)
 
@@ -73,16 +79,19 @@ def test_a_failed_write_leaves_the_old_file(tmp_path):
     assert path.read_bytes() == before and len(list(tmp_path.iterdir())) == 1
 
 
-@pytest.mark.parametrize("episode, fragment", [
-    (Episode([frames().astype(np.float32) / 255]), "must be uint8"),
-    (Episode([frames()[..., :2]]), r"\(T, H, W, 3\)"),
-    (Episode([frames().transpose(0, 3, 1, 2)]), "channels-first"),
-    (Episode([frames()], actions=np.zeros((T - 1, 2))), "actions has 5 rows but the episode has 6 frames"),
-    (Episode([frames()], success=np.zeros(T, np.int64)), "success must be a"),
-    (Episode([frames()], rewards=np.zeros((T, 2))), r"rewards must have shape \(T,\)"),
-    (Episode([frames(), frames(t=T - 1)], image_keys=("a", "b")), "different numbers of frames"),
-    (Episode([frames()], meta={"bad": object()}), "JSON-serialisable"),
-])
+@pytest.mark.parametrize(
+    "episode, fragment",
+    [
+        (Episode([frames().astype(np.float32) / 255]), "must be uint8"),
+        (Episode([frames()[..., :2]]), r"\(T, H, W, 3\)"),
+        (Episode([frames().transpose(0, 3, 1, 2)]), "channels-first"),
+        (Episode([frames()], actions=np.zeros((T - 1, 2))), "actions has 5 rows but the episode has 6 frames"),
+        (Episode([frames()], success=np.zeros(T, np.int64)), "success must be a"),
+        (Episode([frames()], rewards=np.zeros((T, 2))), r"rewards must have shape \(T,\)"),
+        (Episode([frames(), frames(t=T - 1)], image_keys=("a", "b")), "different numbers of frames"),
+        (Episode([frames()], meta={"bad": object()}), "JSON-serialisable"),
+    ],
+)
 def test_write_refuses_what_the_contract_rejects(tmp_path, episode, fragment):
     with pytest.raises(EpisodeError, match=fragment):
         write_episode(tmp_path / "e.npz", episode)
@@ -159,8 +168,9 @@ def test_episode_frames_match_the_whole_episode(tmp_path, kind):
         path = tmp_path / "e.npy"
         np.save(path, imgs)
     else:
-        path = write_episode(tmp_path / "e.npz", Episode([imgs], actions=np.zeros((T, 2))),
-                             compress=kind == "npz_compressed")
+        path = write_episode(
+            tmp_path / "e.npz", Episode([imgs], actions=np.zeros((T, 2))), compress=kind == "npz_compressed"
+        )
     fr = EpisodeFrames(path)
     assert len(fr) == T
     got = fr.read([5, 0, 3, 5])

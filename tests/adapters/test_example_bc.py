@@ -25,13 +25,26 @@ def load_example():
 
 @pytest.mark.slow
 def test_smoke_run_succeeds_above_threshold(tmp_path):
-    env = {**os.environ, "STP_HUB_CACHE": str(tmp_path / "stp_cache"), "OMP_NUM_THREADS": "1",
-           "PYTHONPATH": os.pathsep.join(filter(None, [str(EXAMPLE.parents[1]), os.environ.get("PYTHONPATH")]))}
-    proc = subprocess.run([sys.executable, str(EXAMPLE), "--smoke", "--threads", "1", "--workdir", str(tmp_path / "w")],
-                          capture_output=True, text=True, timeout=600, env=env, cwd=tmp_path)
+    env = {
+        **os.environ,
+        "STP_HUB_CACHE": str(tmp_path / "stp_cache"),
+        "OMP_NUM_THREADS": "1",
+        "PYTHONPATH": os.pathsep.join(filter(None, [str(EXAMPLE.parents[1]), os.environ.get("PYTHONPATH")])),
+    }
+    proc = subprocess.run(
+        [sys.executable, str(EXAMPLE), "--smoke", "--threads", "1", "--workdir", str(tmp_path / "w")],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        env=env,
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
-    m = re.search(r"RESULT success_rate=([\d.]+) threshold=([\d.]+) untrained_success_rate=([\d.]+) "
-                  r"proprio_only_success_rate=([\d.]+)", proc.stdout)
+    m = re.search(
+        r"RESULT success_rate=([\d.]+) threshold=([\d.]+) untrained_success_rate=([\d.]+) "
+        r"proprio_only_success_rate=([\d.]+)",
+        proc.stdout,
+    )
     assert m, proc.stdout
     rate, threshold, untrained, blind = map(float, m.groups())
     assert threshold == load_example().SUCCESS_THRESHOLD == 0.8

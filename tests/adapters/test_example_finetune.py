@@ -16,8 +16,22 @@ REPO = Path(__file__).resolve().parents[2]
 @pytest.mark.slow
 def test_smoke_run_learns_saves_and_reloads(tmp_path):
     out = tmp_path / "run"
-    r = subprocess.run([sys.executable, str(REPO / "examples" / "finetune_encoder.py"), "--smoke", "--quiet",
-                        "--threads", "1", "--out", str(out)], capture_output=True, text=True, timeout=600, cwd=REPO)
+    r = subprocess.run(
+        [
+            sys.executable,
+            str(REPO / "examples" / "finetune_encoder.py"),
+            "--smoke",
+            "--quiet",
+            "--threads",
+            "1",
+            "--out",
+            str(out),
+        ],
+        capture_output=True,
+        text=True,
+        timeout=600,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr
     summary = json.loads(r.stdout.strip().splitlines()[-1])
     # the loss went down, on held-out images and on the training stream

@@ -33,8 +33,11 @@ def frames(t, seed, h=32, w=32):
 
 def write_npz(path: Path, t: int, seed: int, **extra):
     rng = np.random.default_rng(1000 + seed)
-    arrays = {"images": frames(t, seed), "actions": rng.normal(size=(t, 2)).astype(np.float32),
-              "proprio": rng.normal(size=(t, 3)).astype(np.float32)}
+    arrays = {
+        "images": frames(t, seed),
+        "actions": rng.normal(size=(t, 2)).astype(np.float32),
+        "proprio": rng.normal(size=(t, 3)).astype(np.float32),
+    }
     arrays.update(extra)
     np.savez(path, **arrays)
     return arrays

@@ -130,8 +130,9 @@ def test_bf16_autocast_and_bf16_weights(enc_file, tmp_path):
         out = enc(x)
     assert out.dtype == torch.bfloat16 and torch.allclose(out.float(), ref, atol=0.1)
     out.float().pow(2).mean().backward()
-    assert all(p.grad is not None and p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all()
-               for p in enc.parameters())
+    assert all(
+        p.grad is not None and p.grad.dtype == torch.float32 and torch.isfinite(p.grad).all() for p in enc.parameters()
+    )
 
     half = load_stp(enc_file, dtype="bf16").unfreeze().train()
     assert half.dtype == torch.bfloat16 and half.pos_embed.dtype == torch.float32  # exact table kept
@@ -193,8 +194,10 @@ def test_from_pretrained_is_strict(enc_file, tmp_path):
     good = tmp_path / "good"
     load_stp(enc_file).save_pretrained(good)
     weights = load_file(str(good / "model.safetensors"))
-    for what, sd in (("missing", {k: v for k, v in weights.items() if k != "blocks.1.mlp.fc2.bias"}),
-                     ("unexpected", {**weights, "head.weight": torch.zeros(3, TINY["embed_dim"])})):
+    for what, sd in (
+        ("missing", {k: v for k, v in weights.items() if k != "blocks.1.mlp.fc2.bias"}),
+        ("unexpected", {**weights, "head.weight": torch.zeros(3, TINY["embed_dim"])}),
+    ):
         bad = tmp_path / what
         shutil.copytree(good, bad)
         save_file(sd, str(bad / "model.safetensors"))

@@ -93,8 +93,11 @@ def test_dict_image_keys_are_found_by_default(enc):
 
 def test_configuration_errors(enc):
     with pytest.raises(ValueError, match="it has no keys"):
-        STPObservation(TransformObservation(PointReachEnv(), lambda o: o["image"],
-                                            PointReachEnv().observation_space["image"]), enc, keys=["image"])
+        STPObservation(
+            TransformObservation(PointReachEnv(), lambda o: o["image"], PointReachEnv().observation_space["image"]),
+            enc,
+            keys=["image"],
+        )
     with pytest.raises(ValueError, match=r"key 'rgb' not found; the Dict observation has \['image', 'proprio'\]"):
         STPObservation(PointReachEnv(), enc, keys=["rgb"])
     with pytest.raises(ValueError, match="must be a 1-D Box for proprio"):
@@ -111,9 +114,11 @@ def test_configuration_errors(enc):
 
 @pytest.mark.slow
 def test_missing_gymnasium_gives_the_install_hint():
-    code = ("import sys; sys.modules['gymnasium'] = None\n"
-            "try:\n    from stp_hub.adapters import STPObservation\n"
-            "except ImportError as e:\n    print(e)\n")
+    code = (
+        "import sys; sys.modules['gymnasium'] = None\n"
+        "try:\n    from stp_hub.adapters import STPObservation\n"
+        "except ImportError as e:\n    print(e)\n"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert 'pip install "stp-hub[gym]"' in out.stdout, out.stdout + out.stderr
 
@@ -161,7 +166,7 @@ def test_disabled_autoreset_restarts_only_the_masked_histories(enc):
     assert np.abs(obs[1:, :D]).max() > 0  # continuing: the dot moved since the last frame
     np.testing.assert_array_equal(obs[1:], before[1:])  # not reset: same observation, same history
     current = torch.from_numpy(venv.envs[0].render()).permute(2, 0, 1)[None]
-    np.testing.assert_allclose(obs[0, D:2 * D], vec.obs_encoder.encode_frames(current)[0].numpy(), atol=1e-5)
+    np.testing.assert_allclose(obs[0, D : 2 * D], vec.obs_encoder.encode_frames(current)[0].numpy(), atol=1e-5)
 
 
 def test_same_step_autoreset_is_refused(enc):
@@ -184,8 +189,9 @@ def test_cached_bc_windows_equal_what_the_wrapper_feeds_the_policy(enc, tmp_path
         done = terminated or truncated
     assert len(outs) >= 4
     (tmp_path / "demos").mkdir()
-    np.savez(tmp_path / "demos" / "ep.npz", images=np.stack(images), proprio=np.stack(proprio),
-             actions=np.stack(actions))
+    np.savez(
+        tmp_path / "demos" / "ep.npz", images=np.stack(images), proprio=np.stack(proprio), actions=np.stack(actions)
+    )
     cache = FeatureCache(enc, tmp_path / "cache", progress=False)
     cache.build(tmp_path / "demos")
     ds = cache.dataset(frames=3)

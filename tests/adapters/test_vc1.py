@@ -65,8 +65,8 @@ def test_transform_on_pil_and_tensors_matches_extract(tiny, picture):
 
     chw = torch.from_numpy(np.asarray(picture).copy()).permute(2, 0, 1)
     inputs = {
-        "float CHW in [0, 1]": chw.float() / 255,      # VC-1 style: a ToTensor'd image
-        "uint8 CHW": chw,                              # (VC-1 would pass these through unscaled)
+        "float CHW in [0, 1]": chw.float() / 255,  # VC-1 style: a ToTensor'd image
+        "uint8 CHW": chw,  # (VC-1 would pass these through unscaled)
         "float NCHW batch": torch.stack([chw, chw.flip(-1)]).float() / 255,
         "uint8 HWC numpy": np.asarray(picture),
     }

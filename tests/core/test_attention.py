@@ -37,14 +37,20 @@ def _hand_cls_attention(sd, x):
     n, _, h, w = x.shape
     gh, gw, d = h // 16, w // 16, sd["cls_token"].shape[-1]
     pos = torch.from_numpy(sincos_table(gh, gw, d))
-    t = torch.cat([(sd["cls_token"].reshape(1, 1, d) + pos[:1]).expand(n, 1, d),
-                   reference_patch_embed(sd, x) + pos[1:]], dim=1)
+    t = torch.cat(
+        [(sd["cls_token"].reshape(1, 1, d) + pos[:1]).expand(n, 1, d), reference_patch_embed(sd, x) + pos[1:]], dim=1
+    )
     last = TINY["depth"] - 1
     for b in range(last):
         p = f"blocks.{b}."
         t = t + self_attention(layer_norm(t, sd[p + "norm1.weight"], sd[p + "norm1.bias"]), sd, p + "attn.", H)
-        hdn = gelu(linear(layer_norm(t, sd[p + "norm2.weight"], sd[p + "norm2.bias"]),
-                          sd[p + "mlp.fc1.weight"], sd[p + "mlp.fc1.bias"]))
+        hdn = gelu(
+            linear(
+                layer_norm(t, sd[p + "norm2.weight"], sd[p + "norm2.bias"]),
+                sd[p + "mlp.fc1.weight"],
+                sd[p + "mlp.fc1.bias"],
+            )
+        )
         t = t + linear(hdn, sd[p + "mlp.fc2.weight"], sd[p + "mlp.fc2.bias"])
     p = f"blocks.{last}."
     z = layer_norm(t, sd[p + "norm1.weight"], sd[p + "norm1.bias"])
@@ -101,8 +107,13 @@ def test_picture_follows_the_data_config(tiny):
 def test_cli_writes_a_png_in_a_subprocess(tiny, tmp_path):
     _, path, enc = tiny
     out = tmp_path / "map.png"
-    r = subprocess.run([sys.executable, "-m", "stp_hub", "attention", str(IMAGE), "--model", str(path),
-                        "--out", str(out)], capture_output=True, text=True, timeout=300, cwd=REPO)
+    r = subprocess.run(
+        [sys.executable, "-m", "stp_hub", "attention", str(IMAGE), "--model", str(path), "--out", str(out)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=REPO,
+    )
     assert r.returncode == 0, r.stderr
     with Image.open(out) as pic:
         assert pic.format == "PNG" and pic.size == Image.open(IMAGE).size

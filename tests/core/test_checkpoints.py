@@ -97,22 +97,32 @@ def test_missing_keys_are_named_in_layout_order(tiny_sd, tmp_path):
     path = write_bare_state_dict(tmp_path / "missing.pth", sd)
     with pytest.raises(CheckpointError) as e:
         load_stp(path, arch=TINY_ARCH)
-    _assert_clean_error(e, str(path), "2 missing: blocks.0.attn.proj.weight, norm.bias",
-                        "embed_dim=64, depth=2, patch=16", "published key layout")
+    _assert_clean_error(
+        e,
+        str(path),
+        "2 missing: blocks.0.attn.proj.weight, norm.bias",
+        "embed_dim=64, depth=2, patch=16",
+        "published key layout",
+    )
 
 
 def test_timm_classifier_vit_names_unexpected_and_missing_keys(tmp_path):
     """A supervised timm ViT: head + fc_norm (and no final norm) are not the STP layout."""
     from timm.models.vision_transformer import VisionTransformer
 
-    timm_vit = VisionTransformer(img_size=224, patch_size=16, num_classes=10, global_pool="avg", fc_norm=True,
-                                 **TINY_KW)
+    timm_vit = VisionTransformer(
+        img_size=224, patch_size=16, num_classes=10, global_pool="avg", fc_norm=True, **TINY_KW
+    )
     path = tmp_path / "timm_vit.pth"
     torch.save(timm_vit.state_dict(), path)
     with pytest.raises(CheckpointError) as e:
         load_stp(path, arch=TINY_ARCH)
-    msg = _assert_clean_error(e, "missing: norm.weight, norm.bias", "unexpected: fc_norm.weight, fc_norm.bias, "
-                              "head.weight, head.bias", "STP encoder layout")
+    msg = _assert_clean_error(
+        e,
+        "missing: norm.weight, norm.bias",
+        "unexpected: fc_norm.weight, fc_norm.bias, head.weight, head.bias",
+        "STP encoder layout",
+    )
     assert "expected for ViT with embed_dim=64" in msg
 
 
@@ -122,8 +132,13 @@ def test_vit_small_weights_with_vit_base_arch_name_the_mis_shaped_keys(tmp_path)
     path = write_bare_state_dict(tmp_path / "vits.pth", vits)
     with pytest.raises(CheckpointError) as e:
         load_stp(path, arch=ArchConfig())  # ViT-B
-    msg = _assert_clean_error(e, "150 mis-shaped", "cls_token (expected [1, 1, 768], found [1, 1, 384])",
-                              "expected for ViT with embed_dim=768, depth=12, patch=16", "pass arch=")
+    msg = _assert_clean_error(
+        e,
+        "150 mis-shaped",
+        "cls_token (expected [1, 1, 768], found [1, 1, 384])",
+        "expected for ViT with embed_dim=768, depth=12, patch=16",
+        "pass arch=",
+    )
     assert "missing" not in msg and "unexpected" not in msg
     # the same weights in the encoder container (it records num_heads) load as ViT-S
     enc = load_stp(write_encoder_pth(tmp_path / "vits_encoder.pth", vits, num_heads=6))
@@ -149,8 +164,9 @@ def test_learned_pos_embed_is_refused(tmp_path):
         torch.save(sd_, path)
         with pytest.raises(CheckpointError) as e:
             load_stp(path, arch=TINY_ARCH)
-        _assert_clean_error(e, "'pos_embed' is not STP's fixed 2-D sin-cos table", "max abs difference",
-                            "supervised timm model")
+        _assert_clean_error(
+            e, "'pos_embed' is not STP's fixed 2-D sin-cos table", "max abs difference", "supervised timm model"
+        )
 
 
 def test_half_precision_file_loads_with_the_exact_table(tiny_sd, tmp_path, batch):
@@ -212,9 +228,21 @@ def corrupt(tiny_sd, tmp_path_factory):
     return root, _corrupt_files(root, tiny_sd)
 
 
-@pytest.mark.parametrize("name", ["random.pth", "truncated.pth", "empty.pth", "text.pth", "no_weights_dir",
-                                  "truncated.safetensors", "header_only.safetensors", "random.safetensors",
-                                  "bad_config_dir", "does_not_exist.pth"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "random.pth",
+        "truncated.pth",
+        "empty.pth",
+        "text.pth",
+        "no_weights_dir",
+        "truncated.safetensors",
+        "header_only.safetensors",
+        "random.safetensors",
+        "bad_config_dir",
+        "does_not_exist.pth",
+    ],
+)
 def test_corrupt_file_is_a_checkpoint_error_with_a_fix(name, corrupt):
     root, expected = corrupt
     path = root / name
@@ -252,8 +280,7 @@ def test_unsafe_pickle_is_refused_and_never_executed(where, zip_format, tmp_path
     for fn in (read_checkpoint, lambda p: load_stp(p, arch=TINY_ARCH), lambda p: convert(p, tmp_path / "out")):
         with pytest.raises(CheckpointError) as e:
             fn(path)
-        _assert_clean_error(e, str(path), "not safe to unpickle", "open", "If you trust the file",
-                            "weights_only=False")
+        _assert_clean_error(e, str(path), "not safe to unpickle", "open", "If you trust the file", "weights_only=False")
         assert not marker.exists(), "the payload ran"
     assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())
 
@@ -287,14 +314,23 @@ def test_prefix_on_only_some_keys_is_an_error(tiny_sd, tmp_path):
 
 
 def test_safetensors_with_another_libraries_metadata(tiny_sd, tmp_path, tiny_bare):
-    path = write_safetensors(tmp_path / "foreign.safetensors", tiny_sd,
-                             metadata={"format": "pt", "arch": "vit_base_patch16_224"})
+    path = write_safetensors(
+        tmp_path / "foreign.safetensors", tiny_sd, metadata={"format": "pt", "arch": "vit_base_patch16_224"}
+    )
     assert _state_equal(load_stp(path, arch=TINY_ARCH), load_stp(tiny_bare, arch=TINY_ARCH))
 
 
 # ---------------------------------------------------------------------------- names and registry
-@pytest.mark.parametrize("name, suggestion", [("vit-b61", "vit-b16"), ("VIT-B16", "vit-b16"), ("vitb16", "vit-b16"),
-                                              ("stp_vit_base_patch16", "vit-b16"), ("vit-l61", "vit-l16")])
+@pytest.mark.parametrize(
+    "name, suggestion",
+    [
+        ("vit-b61", "vit-b16"),
+        ("VIT-B16", "vit-b16"),
+        ("vitb16", "vit-b16"),
+        ("stp_vit_base_patch16", "vit-b16"),
+        ("vit-l61", "vit-l16"),
+    ],
+)
 def test_unknown_model_name_has_did_you_mean(name, suggestion):
     with pytest.raises(UnknownModelError) as e:
         load_stp(name)
@@ -358,18 +394,22 @@ def test_list_models():
     assert get_variant("vit-b16").source.filenames == (ENCODER_FILE, FULL_FILE)
 
 
-@pytest.mark.parametrize("env_repo, env_rev, arg_repo, arg_rev, want_repo, want_rev", [
-    (None, None, None, None, PUBLISHED_REPO_ID, "main"),
-    ("mirror/stp", None, None, None, "mirror/stp", "main"),
-    (None, "v1.0", None, None, PUBLISHED_REPO_ID, "v1.0"),
-    ("mirror/stp", "v1.0", None, None, "mirror/stp", "v1.0"),
-    ("mirror/stp", "v1.0", "mine/stp", None, "mine/stp", "v1.0"),
-    ("mirror/stp", "v1.0", None, "abc123", "mirror/stp", "abc123"),
-    ("mirror/stp", "v1.0", "mine/stp", "abc123", "mine/stp", "abc123"),
-    (None, None, "mine/stp", "abc123", "mine/stp", "abc123"),
-])
-def test_resolve_source_argument_beats_env_beats_registry(env_repo, env_rev, arg_repo, arg_rev, want_repo,
-                                                         want_rev, monkeypatch):
+@pytest.mark.parametrize(
+    "env_repo, env_rev, arg_repo, arg_rev, want_repo, want_rev",
+    [
+        (None, None, None, None, PUBLISHED_REPO_ID, "main"),
+        ("mirror/stp", None, None, None, "mirror/stp", "main"),
+        (None, "v1.0", None, None, PUBLISHED_REPO_ID, "v1.0"),
+        ("mirror/stp", "v1.0", None, None, "mirror/stp", "v1.0"),
+        ("mirror/stp", "v1.0", "mine/stp", None, "mine/stp", "v1.0"),
+        ("mirror/stp", "v1.0", None, "abc123", "mirror/stp", "abc123"),
+        ("mirror/stp", "v1.0", "mine/stp", "abc123", "mine/stp", "abc123"),
+        (None, None, "mine/stp", "abc123", "mine/stp", "abc123"),
+    ],
+)
+def test_resolve_source_argument_beats_env_beats_registry(
+    env_repo, env_rev, arg_repo, arg_rev, want_repo, want_rev, monkeypatch
+):
     for var, value in (("STP_HUB_REPO_ID", env_repo), ("STP_HUB_REVISION", env_rev)):
         if value is None:
             monkeypatch.delenv(var, raising=False)
@@ -387,8 +427,14 @@ def test_published_data_config():
     assert cfg.mean == IMAGENET_MEAN == (0.485, 0.456, 0.406)
     assert cfg.std == IMAGENET_STD == (0.229, 0.224, 0.225)
     assert (cfg.interpolation, cfg.resize_mode, cfg.crop_pct) == ("bicubic", "squash", 1.0)
-    assert cfg.to_timm() == {"input_size": (3, 224, 224), "interpolation": "bicubic", "mean": IMAGENET_MEAN,
-                             "std": IMAGENET_STD, "crop_pct": 1.0, "crop_mode": "squash"}
+    assert cfg.to_timm() == {
+        "input_size": (3, 224, 224),
+        "interpolation": "bicubic",
+        "mean": IMAGENET_MEAN,
+        "std": IMAGENET_STD,
+        "crop_pct": 1.0,
+        "crop_mode": "squash",
+    }
     assert DataConfig.from_dict(json.loads(json.dumps(cfg.to_dict()))) == cfg
     with pytest.raises(ValueError, match="resize_mode"):
         DataConfig(resize_mode="crop")
@@ -459,10 +505,12 @@ def test_convert_round_trip(writer, tiny_full_sd, tmp_path, batch):
     src = tmp_path / "src"
     src.mkdir()
     enc_sd = {k: v for k, v in tiny_full_sd.items() if not k.startswith(("decoder_", "mask_token"))}
-    path = {"training": lambda: write_training_checkpoint(src / "train.pth", tiny_full_sd),
-            "full": lambda: write_full_pth(src / "full.pth", tiny_full_sd),
-            "encoder": lambda: write_encoder_pth(src / "enc.pth", tiny_full_sd, num_heads=4),
-            "safetensors": lambda: write_safetensors(src / "enc.safetensors", enc_sd)}[writer]()
+    path = {
+        "training": lambda: write_training_checkpoint(src / "train.pth", tiny_full_sd),
+        "full": lambda: write_full_pth(src / "full.pth", tiny_full_sd),
+        "encoder": lambda: write_encoder_pth(src / "enc.pth", tiny_full_sd, num_heads=4),
+        "safetensors": lambda: write_safetensors(src / "enc.safetensors", enc_sd),
+    }[writer]()
     dst = convert(path, tmp_path / "dst", arch=TINY_ARCH)
     assert _no_temp_files(dst)
     a, b = load_stp(path, arch=TINY_ARCH), load_stp(dst)

@@ -31,8 +31,9 @@ CONSOLE_SCRIPT = Path(sys.executable).parent / ("stp-hub.exe" if os.name == "nt"
 def work(tmp_path_factory, sample_photos):
     """A tiny checkpoint, a folder of real photos (nested, mixed formats) and an isolated env."""
     root = tmp_path_factory.mktemp("cli")
-    sd = random_state_dict("encoder", seed=21, embed_dim=TINY["embed_dim"], depth=TINY["depth"],
-                           num_heads=TINY["num_heads"])
+    sd = random_state_dict(
+        "encoder", seed=21, embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"]
+    )
     ckpt = write_encoder_pth(root / "tiny_encoder.pth", sd, num_heads=TINY["num_heads"])
     imgs = root / "imgs"
     (imgs / "sub").mkdir(parents=True)
@@ -41,17 +42,23 @@ def work(tmp_path_factory, sample_photos):
     Image.fromarray(chelsea).save(imgs / "b.png")
     Image.fromarray(coffee).save(imgs / "sub" / "c.jpg", quality=90)
     (imgs / "notes.txt").write_text("not an image; directory search skips it")
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("STP_HUB_", "HF_")) and k not in ("PYTHONWARNINGS",)}
-    env.update(HF_HOME=str(root / "hf_home"), STP_HUB_CACHE=str(root / "stp_cache"),
-               HF_HUB_DISABLE_TELEMETRY="1", HF_HUB_OFFLINE="1")
+    env = {
+        k: v for k, v in os.environ.items() if not k.startswith(("STP_HUB_", "HF_")) and k not in ("PYTHONWARNINGS",)
+    }
+    env.update(
+        HF_HOME=str(root / "hf_home"),
+        STP_HUB_CACHE=str(root / "stp_cache"),
+        HF_HUB_DISABLE_TELEMETRY="1",
+        HF_HUB_OFFLINE="1",
+    )
     return {"root": root, "ckpt": ckpt, "imgs": imgs, "env": env}
 
 
 def run(work, *args: str, env: Optional[dict] = None, exe: Optional[List[str]] = None) -> subprocess.CompletedProcess:
     cmd = (exe or [sys.executable, "-m", "stp_hub"]) + [str(a) for a in args]
-    return subprocess.run(cmd, cwd=work["root"], env={**work["env"], **(env or {})}, capture_output=True,
-                          text=True, timeout=600)
+    return subprocess.run(
+        cmd, cwd=work["root"], env={**work["env"], **(env or {})}, capture_output=True, text=True, timeout=600
+    )
 
 
 def assert_one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> str:
@@ -97,8 +104,11 @@ def test_info_vit_b16(work):
     assert info["name"] == "vit-b16" and info["timm_name"] == "stp_vit_base_patch16"
     assert info["encoder_parameters"] == 85_798_656 and info["encoder_tensors"] == 150
     assert info["architecture"]["embed_dim"] == 768 and info["architecture"]["depth"] == 12
-    assert info["published_weights"] == {"repo_id": "yangjiange/STP", "revision": "main",
-                                         "files": ["stp_vitb_encoder.pth", "stp_vitb.pth"]}
+    assert info["published_weights"] == {
+        "repo_id": "yangjiange/STP",
+        "revision": "main",
+        "files": ["stp_vitb_encoder.pth", "stp_vitb.pth"],
+    }
     assert info["data_config"] == get_variant("vit-b16").data.to_dict()
     assert info["data_config"]["input_size"] == [224, 224] and info["data_config"]["resize_mode"] == "squash"
 
@@ -151,8 +161,19 @@ def test_extract_globs_to_safetensors(work):
 @pytest.mark.slow
 def test_extract_explicit_files_to_pt_in_the_given_order(work):
     out = work["root"] / "files.pt"
-    proc = run(work, "extract", "imgs/b.png", "imgs/sub/c.jpg", "imgs/a.png", "imgs/b.png",
-               "--model", work["ckpt"], "--out", out, "--quiet")
+    proc = run(
+        work,
+        "extract",
+        "imgs/b.png",
+        "imgs/sub/c.jpg",
+        "imgs/a.png",
+        "imgs/b.png",
+        "--model",
+        work["ckpt"],
+        "--out",
+        out,
+        "--quiet",
+    )
     assert proc.returncode == 0, proc.stderr
     saved = torch.load(out, weights_only=True)
     assert saved["files"] == ["imgs/b.png", "imgs/sub/c.jpg", "imgs/a.png"]  # duplicates dropped
@@ -175,12 +196,15 @@ def test_extract_refuses_to_overwrite_without_force(work):
     assert leftovers == []
 
 
-@pytest.mark.parametrize("args, needles", [
-    (["imgs", "--out", "feats.txt"], ["--out must end in .npy, .safetensors, .pt", "feats.txt"]),
-    (["missing_dir", "--out", "x.npy"], ["input 'missing_dir' does not exist"]),
-    (["imgs/*.gif", "--out", "x.npy"], ["the pattern 'imgs/*.gif' matches no files"]),
-    (["imgs", "--out", "x.npy", "--batch-size", "0"], ["--batch-size must be >= 1"]),
-])
+@pytest.mark.parametrize(
+    "args, needles",
+    [
+        (["imgs", "--out", "feats.txt"], ["--out must end in .npy, .safetensors, .pt", "feats.txt"]),
+        (["missing_dir", "--out", "x.npy"], ["input 'missing_dir' does not exist"]),
+        (["imgs/*.gif", "--out", "x.npy"], ["the pattern 'imgs/*.gif' matches no files"]),
+        (["imgs", "--out", "x.npy", "--batch-size", "0"], ["--batch-size must be >= 1"]),
+    ],
+)
 def test_extract_argument_errors(args, needles, work):
     assert_one_line_error(run(work, "extract", *args, "--model", work["ckpt"]), *needles)
     assert not (work["root"] / "x.npy").exists()
@@ -190,8 +214,9 @@ def test_extract_folder_without_images(work):
     empty = work["root"] / "no_images"
     empty.mkdir(exist_ok=True)
     (empty / "readme.md").write_text("nothing to see")
-    assert_one_line_error(run(work, "extract", empty, "--out", "x.npy", "--model", work["ckpt"]),
-                          "no images", "no_images")
+    assert_one_line_error(
+        run(work, "extract", empty, "--out", "x.npy", "--model", work["ckpt"]), "no images", "no_images"
+    )
 
 
 @pytest.mark.slow
@@ -237,10 +262,19 @@ def test_extract_offline_without_cache_prints_the_offline_paragraph(work):
     out = work["root"] / "offline.npy"
     hf_home = work["root"] / "empty_hf_home"
     hf_home.mkdir()
-    proc = run(work, "extract", "imgs", "--model", "vit-b16", "--out", out, "--offline", "--quiet",
-               env={"HF_HUB_OFFLINE": "1", "HF_HOME": str(hf_home)})
-    line = assert_one_line_error(proc, "HF_HUB_OFFLINE", "To fix it", "stp_vitb_encoder.pth",
-                                 "not in the local cache")
+    proc = run(
+        work,
+        "extract",
+        "imgs",
+        "--model",
+        "vit-b16",
+        "--out",
+        out,
+        "--offline",
+        "--quiet",
+        env={"HF_HUB_OFFLINE": "1", "HF_HOME": str(hf_home)},
+    )
+    line = assert_one_line_error(proc, "HF_HUB_OFFLINE", "To fix it", "stp_vitb_encoder.pth", "not in the local cache")
     assert str(hf_home) in line
     assert not out.exists()
 

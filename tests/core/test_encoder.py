@@ -33,8 +33,9 @@ def tiny_sd():
 @pytest.fixture(scope="module")
 def tiny_pth(tiny_sd, tmp_path_factory):
     """``stp_vitb_encoder.pth``-style container (records num_heads) of the tiny encoder."""
-    return write_encoder_pth(tmp_path_factory.mktemp("enc") / "stp_vitb_encoder.pth", tiny_sd,
-                             num_heads=TINY["num_heads"])
+    return write_encoder_pth(
+        tmp_path_factory.mktemp("enc") / "stp_vitb_encoder.pth", tiny_sd, num_heads=TINY["num_heads"]
+    )
 
 
 @pytest.fixture()
@@ -117,9 +118,14 @@ def test_optimizer_step_on_policy_head_leaves_encoder_bitwise_unchanged(enc):
 
 # ---------------------------------------------------------------------------- dtype and device
 @pytest.mark.slow
-@pytest.mark.parametrize("dtype, expected", [
-    ("fp32", torch.float32), (torch.bfloat16, torch.bfloat16), ("fp16", torch.float16),
-])
+@pytest.mark.parametrize(
+    "dtype, expected",
+    [
+        ("fp32", torch.float32),
+        (torch.bfloat16, torch.bfloat16),
+        ("fp16", torch.float16),
+    ],
+)
 def test_dtype_is_honoured_for_params_and_outputs(dtype, expected, tiny_pth, tiny_sd):
     enc = load_stp(tiny_pth, dtype=dtype)
     assert enc.dtype == expected
@@ -136,9 +142,16 @@ def test_dtype_is_honoured_for_params_and_outputs(dtype, expected, tiny_pth, tin
     assert cos >= (0.9999 if expected == torch.bfloat16 else 0.99999), cos
 
 
-@pytest.mark.parametrize("name, dtype", [("fp32", torch.float32), ("bf16", torch.bfloat16),
-                                         ("bfloat16", torch.bfloat16), ("fp16", torch.float16),
-                                         ("half", torch.float16)])
+@pytest.mark.parametrize(
+    "name, dtype",
+    [
+        ("fp32", torch.float32),
+        ("bf16", torch.bfloat16),
+        ("bfloat16", torch.bfloat16),
+        ("fp16", torch.float16),
+        ("half", torch.float16),
+    ],
+)
 def test_string_and_torch_dtype_give_the_same_weights(name, dtype, tiny_pth):
     a = load_stp(tiny_pth, dtype=name)
     b = load_stp(tiny_pth, dtype=dtype)
@@ -273,14 +286,17 @@ def test_size_not_a_multiple_of_16_names_size_and_fix(h, w, enc):
         assert "resize to e.g." in msg and "extract" in msg
 
 
-@pytest.mark.parametrize("shape, needle", [
-    ((3, 224, 224), "unsqueeze(0)"),
-    ((1, 1, 3, 224, 224), "4-D batch"),
-    ((224, 224), "4-D batch"),
-    ((1, 1, 224, 224), "3 input channels"),
-    ((1, 4, 224, 224), "3 input channels"),
-    ((1, 224, 224, 3), "permute(0, 3, 1, 2)"),
-])
+@pytest.mark.parametrize(
+    "shape, needle",
+    [
+        ((3, 224, 224), "unsqueeze(0)"),
+        ((1, 1, 3, 224, 224), "4-D batch"),
+        ((224, 224), "4-D batch"),
+        ((1, 1, 224, 224), "3 input channels"),
+        ((1, 4, 224, 224), "3 input channels"),
+        ((1, 224, 224, 3), "permute(0, 3, 1, 2)"),
+    ],
+)
 def test_wrong_rank_or_channels_is_a_clear_error(shape, needle, enc):
     with pytest.raises(ValueError) as e:
         enc(torch.zeros(shape))

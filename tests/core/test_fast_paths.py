@@ -52,8 +52,9 @@ def plain_cls(enc: STPEncoder, images) -> torch.Tensor:
 
 # ---------------------------------------------------------------------------- folded normalisation
 @pytest.mark.slow
-@pytest.mark.parametrize("data", [DataConfig(), DataConfig(mean=(0.5, 0.4, 0.3), std=(0.2, 0.25, 0.3))],
-                         ids=["imagenet", "custom-mean-std"])
+@pytest.mark.parametrize(
+    "data", [DataConfig(), DataConfig(mean=(0.5, 0.4, 0.3), std=(0.2, 0.25, 0.3))], ids=["imagenet", "custom-mean-std"]
+)
 def test_folded_uint8_matches_plain_path(data):
     enc = tiny_encoder(data=data)
     imgs = uint8_images(5)
@@ -108,7 +109,10 @@ def test_fold_follows_dtype_change():
     enc.extract(imgs)
     enc.to(torch.bfloat16)
     assert enc.extract(imgs).dtype == torch.float32
-    assert enc.feature_extractor().folded.cached is not None and enc.feature_extractor().folded.cached[0].dtype == torch.bfloat16
+    assert (
+        enc.feature_extractor().folded.cached is not None
+        and enc.feature_extractor().folded.cached[0].dtype == torch.bfloat16
+    )
 
 
 # ---------------------------------------------------------------------------- position table, dtypes

@@ -36,7 +36,7 @@ LOAD = textwrap.dedent("""
 
 def _run(hub, hf_home, stp_cache, *, offline=False, env=None, kwargs=None):
     extra = {"STP_HUB_CACHE": str(stp_cache), **(env or {})}
-    code = LOAD if not kwargs else LOAD.replace("sys.argv[1] if len(sys.argv) > 1 else \"{}\"", repr(json.dumps(kwargs)))
+    code = LOAD if not kwargs else LOAD.replace('sys.argv[1] if len(sys.argv) > 1 else "{}"', repr(json.dumps(kwargs)))
     proc = run_hf_client(code, hub, hf_home, offline=offline, extra_env=extra, timeout=300)
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     assert lines, f"no result (rc={proc.returncode}):\n{proc.stdout}\n{proc.stderr[-3000:]}"
@@ -48,8 +48,15 @@ def _run(hub, hf_home, stp_cache, *, offline=False, env=None, kwargs=None):
 
 @pytest.fixture()
 def hub(vitb_files):
-    with FakeHub({REPO: {"stp_vitb_encoder.pth": vitb_files["encoder"], "stp_vitb.pth": vitb_files["full"],
-                         "config.json": b'{"note": "informational"}'}}) as h:
+    with FakeHub(
+        {
+            REPO: {
+                "stp_vitb_encoder.pth": vitb_files["encoder"],
+                "stp_vitb.pth": vitb_files["full"],
+                "config.json": b'{"note": "informational"}',
+            }
+        }
+    ) as h:
         yield h
 
 
@@ -108,7 +115,7 @@ def test_bad_download_gives_clear_error_and_does_not_poison_the_cache(lie, hub, 
         bad = HubFile(good, truncate=len(data) // 2)
     else:
         corrupted = bytearray(data)
-        corrupted[len(data) // 2: len(data) // 2 + 4096] = b"\0" * 4096
+        corrupted[len(data) // 2 : len(data) // 2 + 4096] = b"\0" * 4096
         bad = HubFile(good, serve=bytes(corrupted))
     hub.set_file(REPO, "stp_vitb_encoder.pth", bad)
     hf_home, cache = tmp_path / "hf", tmp_path / "stp"
@@ -135,8 +142,15 @@ def test_offline_without_cache_prints_the_paragraph(hub, tmp_path):
     out = _run(hub, tmp_path / "hf", tmp_path / "stp", offline=True)
     assert out["rc"] == 3 and out["error"] == "WeightsUnavailableError"
     msg = out["message"]
-    for needle in ("stp_vitb_encoder.pth", "stp_vitb.pth", REPO, "HF_HUB_OFFLINE", str(tmp_path / "hf"),
-                   "load_stp('/path/to", "STP_HUB_REPO_ID"):
+    for needle in (
+        "stp_vitb_encoder.pth",
+        "stp_vitb.pth",
+        REPO,
+        "HF_HUB_OFFLINE",
+        str(tmp_path / "hf"),
+        "load_stp('/path/to",
+        "STP_HUB_REPO_ID",
+    ):
         assert needle in msg, f"{needle!r} missing from: {msg}"
     assert hub.requests == []
     assert "Traceback" not in out["stderr"]
@@ -181,10 +195,12 @@ def test_force_download_reaches_huggingface_hub(hub, tmp_path):
     import stp_hub
     from tests.kit.published import TINY, random_state_dict, write_encoder_pth
 
-    sd = random_state_dict("encoder", seed=51, embed_dim=TINY["embed_dim"], depth=TINY["depth"],
-                           num_heads=TINY["num_heads"])
-    out_dir = stp_hub.convert(write_encoder_pth(tmp_path / "tiny.pth", sd, num_heads=TINY["num_heads"]),
-                              tmp_path / "conv")
+    sd = random_state_dict(
+        "encoder", seed=51, embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"]
+    )
+    out_dir = stp_hub.convert(
+        write_encoder_pth(tmp_path / "tiny.pth", sd, num_heads=TINY["num_heads"]), tmp_path / "conv"
+    )
     hub.add_repo("me/tiny", {p.name: p for p in out_dir.iterdir()})
     code = textwrap.dedent("""
         import json, stp_hub

@@ -125,8 +125,13 @@ def test_per_module_switch_leaves_other_models_fused():
 @pytest.mark.slow
 def test_env_var_disables_at_import():
     code = "import stp_hub.inference as i; print(i.fused_blocks_enabled())"
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
-                         env={"STP_HUB_FUSED": "0", "PATH": ""})
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        env={"STP_HUB_FUSED": "0", "PATH": ""},
+    )
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "False"
 
@@ -169,9 +174,11 @@ class _Failing:
 
     def __getattr__(self, name):
         if name == self._what:
+
             def fail(*args, **kwargs):
                 self.calls += 1
                 raise RuntimeError(f"{name}: no kernel for this CPU")
+
             return _Op(fail)
         return getattr(self._real, name)
 

@@ -73,8 +73,9 @@ def test_image_files_natural_order_skips_hidden_and_non_images(tmp_path):
     px = np.zeros((2, 2, 3), np.uint8)
     for name in ("10.png", "2.JPG", "1.webp", ".hidden.png", "notes.txt", "actions.npy"):
         if name.lower().endswith(IMAGE_EXTENSIONS):
-            Image.fromarray(px).save(tmp_path / name, format={"png": "PNG", "jpg": "JPEG", "webp": "WEBP"}[
-                name.rsplit(".", 1)[1].lower()])
+            Image.fromarray(px).save(
+                tmp_path / name, format={"png": "PNG", "jpg": "JPEG", "webp": "WEBP"}[name.rsplit(".", 1)[1].lower()]
+            )
         else:
             (tmp_path / name).write_bytes(b"x")
     (tmp_path / "sub.png").mkdir()  # a folder with an image-like name is not an image

@@ -46,7 +46,7 @@ def _imports(mod: str, path: Path, known: Set[str]) -> Set[str]:
         elif isinstance(node, ast.ImportFrom):
             if node.level:
                 base = package.split(".")
-                base = base[:len(base) - (node.level - 1)]
+                base = base[: len(base) - (node.level - 1)]
                 prefix = ".".join(base + ([node.module] if node.module else []))
             else:
                 prefix = node.module or ""
@@ -119,23 +119,33 @@ def test_the_graph_sees_function_level_imports():
 def test_no_import_cycles():
     cycles = _cycles(_graph())
     assert cycles == [], "import cycles (lower layers must not import higher ones): " + "; ".join(
-        " <-> ".join(c) for c in cycles)
+        " <-> ".join(c) for c in cycles
+    )
 
 
 def test_low_layers_never_import_the_model():
     graph = _graph()
-    for low in ("stp_hub.registry", "stp_hub.sources", "stp_hub.hub", "stp_hub.store", "stp_hub.checkpoints",
-                "stp_hub.serialization", "stp_hub.weights"):
+    for low in (
+        "stp_hub.registry",
+        "stp_hub.sources",
+        "stp_hub.hub",
+        "stp_hub.store",
+        "stp_hub.checkpoints",
+        "stp_hub.serialization",
+        "stp_hub.weights",
+    ):
         assert not graph[low] & {"stp_hub.encoder", "stp_hub.loader"}, (low, graph[low])
     assert not graph["stp_hub.hub"] & {"stp_hub.checkpoints", "stp_hub.serialization", "stp_hub.weights"}
     assert "stp_hub.loader" not in graph["stp_hub.encoder"]
 
 
 def test_import_stp_hub_is_light_and_installs_no_hook():
-    code = ("import json, sys; before = list(sys.meta_path); import stp_hub; "
-            "print(json.dumps({'hooks': [type(f).__name__ for f in sys.meta_path if f not in before], "
-            "'heavy': [m for m in ('torch', 'timm', 'huggingface_hub') if m in sys.modules], "
-            "'register_timm': callable(getattr(stp_hub, 'register_timm', None))}))")
+    code = (
+        "import json, sys; before = list(sys.meta_path); import stp_hub; "
+        "print(json.dumps({'hooks': [type(f).__name__ for f in sys.meta_path if f not in before], "
+        "'heavy': [m for m in ('torch', 'timm', 'huggingface_hub') if m in sys.modules], "
+        "'register_timm': callable(getattr(stp_hub, 'register_timm', None))}))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout.strip().splitlines()[-1])

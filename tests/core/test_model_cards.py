@@ -49,7 +49,7 @@ def _sections(text: str, level: int = 2) -> Dict[str, str]:
         if line.startswith("```"):
             in_code = not in_code
         if not in_code and line.startswith(marker):
-            current = line[len(marker):].strip()
+            current = line[len(marker) :].strip()
             out[current] = ""
         elif current is not None:
             out[current] += line + "\n"
@@ -84,8 +84,11 @@ def _check_quickstart(code: str) -> ast.Module:
 
 
 def _load_stp_calls(tree: ast.Module) -> List[ast.Call]:
-    return [n for n in ast.walk(tree)
-            if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "load_stp"]
+    return [
+        n
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Call) and isinstance(n.func, ast.Name) and n.func.id == "load_stp"
+    ]
 
 
 def test_there_is_a_card_for_every_variant():
@@ -146,14 +149,18 @@ def test_every_results_table_is_attributed(path: Path):
 def test_paper_numbers_present():
     b16 = (CARD_DIR / "vit-b16.md").read_text(encoding="utf-8")
     # Table 1 (STP Ego / Ego+I / Post PT / E2E FT), Table 2 (STP), Table 3 (STP WA).
-    for row in ("| 92.0 | 40.9 | 62.1 | 48.0 | 69.3 | 63.7 |", "| 94.1 | 42.5 | 61.6 | 47.3 | 66.7 | 64.2 |",
-                "| 97.3 | 53.6 | 82.8 | 63.3 | 78.0 | 76.4 |", "| 87.2 | 52.4 | 55.2 | 40.0 | 70.4 | 62.9 |"):
+    for row in (
+        "| 92.0 | 40.9 | 62.1 | 48.0 | 69.3 | 63.7 |",
+        "| 94.1 | 42.5 | 61.6 | 47.3 | 66.7 | 64.2 |",
+        "| 97.3 | 53.6 | 82.8 | 63.3 | 78.0 | 76.4 |",
+        "| 87.2 | 52.4 | 55.2 | 40.0 | 70.4 | 62.9 |",
+    ):
         assert row in b16
     for figure in ("41.3±0.3", "51.3±1.4", "| 49.3 |", "| 46.3 |"):
         assert figure in b16
     l16 = (CARD_DIR / "vit-l16.md").read_text(encoding="utf-8")
     assert "| 97.3 | 57.4 | 85.0 | 70.0 | 75.4 | 78.4 |" in l16  # Table 1, STP-L/16 (Post PT)
-    assert "36.7±1.3" in l16 and "58.6±0.9" in l16               # Table 2, STP-L/16
+    assert "36.7±1.3" in l16 and "58.6±0.9" in l16  # Table 2, STP-L/16
     s16 = _sections(ModelCard.load(CARD_DIR / "vit-s16.md").text)["Results"]
     assert "reports no results for ViT-S/16" in s16
     assert not re.search(r"\d+\.\d", s16), "the ViT-S/16 card must not quote numbers"
@@ -227,17 +234,20 @@ def test_render_model_card_for_derived_models(name: str, tmp_path: Path):
     assert ("model_cards/vit-b16.md" in card.text) == (name == "vit-b16")
 
 
-@pytest.mark.parametrize("source, repo", [
-    ("yangjiange/STP", "yangjiange/STP"),
-    ("yangjiange/STP@main/stp_vitb_encoder.pth", "yangjiange/STP"),  # what save_pretrained records
-    ("hf-hub:someone/my-stp@v1", "someone/my-stp"),
-    ("hf-hub:someone/my-stp", "someone/my-stp"),
-    ("/home/me/ckpts/stp_vitb.pth", None),
-    ("./stp_vitb.pth", None),
-    ("~/stp_vitb.pth", None),
-    ("C:\\ckpts\\stp_vitb.pth", None),
-    ("no-slash", None),
-])
+@pytest.mark.parametrize(
+    "source, repo",
+    [
+        ("yangjiange/STP", "yangjiange/STP"),
+        ("yangjiange/STP@main/stp_vitb_encoder.pth", "yangjiange/STP"),  # what save_pretrained records
+        ("hf-hub:someone/my-stp@v1", "someone/my-stp"),
+        ("hf-hub:someone/my-stp", "someone/my-stp"),
+        ("/home/me/ckpts/stp_vitb.pth", None),
+        ("./stp_vitb.pth", None),
+        ("~/stp_vitb.pth", None),
+        ("C:\\ckpts\\stp_vitb.pth", None),
+        ("no-slash", None),
+    ],
+)
 def test_hub_repo_id(source, repo):
     assert hub_repo_id(source) == repo
 

@@ -101,8 +101,13 @@ def test_cast_read_of_safetensors_equals_mmap_then_cast(tmp_path, dtype):
     from stp_hub.errors import CheckpointError
 
     g = torch.Generator().manual_seed(0)
-    sd = {"pos_embed": torch.randn(1, 5, 8, generator=g), "blocks.0.attn.qkv.weight": torch.randn(24, 8, generator=g),
-          "norm.bias": torch.randn(8, generator=g), "steps": torch.arange(3), "empty": torch.zeros(0)}
+    sd = {
+        "pos_embed": torch.randn(1, 5, 8, generator=g),
+        "blocks.0.attn.qkv.weight": torch.randn(24, 8, generator=g),
+        "norm.bias": torch.randn(8, generator=g),
+        "steps": torch.arange(3),
+        "empty": torch.zeros(0),
+    }
     path = tmp_path / "w.safetensors"
     save_file(sd, str(path))
     got = read_checkpoint(path, dtype=dtype).state_dict

@@ -28,8 +28,9 @@ def test_readme_python_snippets_run(vitb_files, tmp_path):
     (work / "examples").symlink_to(ROOT / "examples")
     code = "\n\n".join(readme_python_blocks())
     with FakeHub({"yangjiange/STP": {"stp_vitb_encoder.pth": vitb_files["encoder"]}}) as hub:
-        proc = run_hf_client(code, hub, tmp_path / "hf", cwd=work, timeout=600,
-                             extra_env={"STP_HUB_CACHE": str(tmp_path / "stp")})
+        proc = run_hf_client(
+            code, hub, tmp_path / "hf", cwd=work, timeout=600, extra_env={"STP_HUB_CACHE": str(tmp_path / "stp")}
+        )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "torch.Size([2, 768]) torch.float32" in proc.stdout
     assert "torch.Size([8, 768])" in proc.stdout

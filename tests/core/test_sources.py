@@ -22,8 +22,9 @@ ROOT = Path(__file__).resolve().parents[2]
 
 @pytest.fixture
 def tiny_file(tmp_path):
-    sd = random_state_dict("encoder", seed=31, embed_dim=TINY["embed_dim"], depth=TINY["depth"],
-                           num_heads=TINY["num_heads"])
+    sd = random_state_dict(
+        "encoder", seed=31, embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"]
+    )
     return write_encoder_pth(tmp_path / "tiny_encoder.pth", sd, num_heads=TINY["num_heads"])
 
 
@@ -33,9 +34,14 @@ def test_registry_names():
     assert parse_source("vit-s16") == RegistrySource("vit-s16") and str(parse_source("vit-s16")) == "vit-s16"
 
 
-@pytest.mark.parametrize("spec, repo, rev", [("hf-hub:me/stp-ft", "me/stp-ft", None),
-                                             ("hf-hub:me/stp-ft@v1.0", "me/stp-ft", "v1.0"),
-                                             ("hf-hub:Org_1/my.model-2@main", "Org_1/my.model-2", "main")])
+@pytest.mark.parametrize(
+    "spec, repo, rev",
+    [
+        ("hf-hub:me/stp-ft", "me/stp-ft", None),
+        ("hf-hub:me/stp-ft@v1.0", "me/stp-ft", "v1.0"),
+        ("hf-hub:Org_1/my.model-2@main", "Org_1/my.model-2", "main"),
+    ],
+)
 def test_hub_repos(spec, repo, rev):
     src = parse_source(spec)
     assert src == HubRepoSource(repo, rev)
@@ -90,12 +96,20 @@ BAD = [
     ("hf-hub:a--b/c", InvalidSourceError, (ValueError,), "is not a valid hub repo id"),
     ("hf-hub:a/b/c", InvalidSourceError, (ValueError,), "is not a valid hub repo id"),
     ("hf-hub:me/x@", InvalidSourceError, (ValueError,), "gives no revision"),
-    ("./missing/stp_vitb_encoder.pth", SourceNotFoundError, (CheckpointError, FileNotFoundError),
-     "no checkpoint at ./missing/stp_vitb_encoder.pth: the path does not exist"),
+    (
+        "./missing/stp_vitb_encoder.pth",
+        SourceNotFoundError,
+        (CheckpointError, FileNotFoundError),
+        "no checkpoint at ./missing/stp_vitb_encoder.pth: the path does not exist",
+    ),
     ("nowhere.safetensors", SourceNotFoundError, (CheckpointError, FileNotFoundError), "the path does not exist"),
     ("~/no/such/dir", SourceNotFoundError, (CheckpointError, FileNotFoundError), "the path does not exist"),
-    ("vit-b61.pth", SourceNotFoundError, (CheckpointError, FileNotFoundError),
-     "did you mean the model name 'vit-b16'?"),
+    (
+        "vit-b61.pth",
+        SourceNotFoundError,
+        (CheckpointError, FileNotFoundError),
+        "did you mean the model name 'vit-b16'?",
+    ),
     ("vit-b61", UnknownModelError, (KeyError,), "unknown model 'vit-b61'. Did you mean 'vit-b16'"),
     ("ViT-B/16x", SourceNotFoundError, (FileNotFoundError,), "did you mean the model name"),
     ("stp_vit_base_patch16", UnknownModelError, (KeyError,), "Did you mean 'vit-b16'"),  # a timm name
@@ -117,8 +131,10 @@ def test_bad_types_fail_clearly():
 
 
 def test_parsing_is_light():
-    code = ("import json, sys; from stp_hub.sources import parse_source; parse_source('vit-b16'); "
-            "print(json.dumps([m for m in ('torch', 'timm', 'huggingface_hub') if m in sys.modules]))")
+    code = (
+        "import json, sys; from stp_hub.sources import parse_source; parse_source('vit-b16'); "
+        "print(json.dumps([m for m in ('torch', 'timm', 'huggingface_hub') if m in sys.modules]))"
+    )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, cwd=ROOT, timeout=120)
     assert out.returncode == 0, out.stderr
     assert json.loads(out.stdout.strip().splitlines()[-1]) == []
@@ -142,8 +158,13 @@ def test_load_stp_load_pretrain_model_and_hubconf_route_through_parse_source(spe
     hubconf_spec = importlib.util.spec_from_file_location("stp_hubconf_sources", ROOT / "hubconf.py")
     hubconf = importlib.util.module_from_spec(hubconf_spec)
     hubconf_spec.loader.exec_module(hubconf)
-    for fn in (load_stp, load_pretrain_model, hubconf.stp_encoder, lambda s: hubconf.stp_vit_b16(checkpoint=s),
-               lambda s: convert(s, "/nonexistent-out-dir-never-written")):
+    for fn in (
+        load_stp,
+        load_pretrain_model,
+        hubconf.stp_encoder,
+        lambda s: hubconf.stp_vit_b16(checkpoint=s),
+        lambda s: convert(s, "/nonexistent-out-dir-never-written"),
+    ):
         _same_error(fn, spec)
 
 
@@ -193,10 +214,14 @@ def test_cards_read_hub_ids_through_parse_source(tmp_path):
         assert cards.hub_repo_id(not_a_repo) is None, not_a_repo
 
 
-@pytest.mark.parametrize("args, needle", [(["extract", "x.png", "--model", "", "--out", "f.npy"], "is empty"),
-                                          (["convert", "hf-hub:", "out"], "names no repository"),
-                                          (["attention", "img.png", "--model", "vit-b61", "--out", "m.png"],
-                                           "Did you mean 'vit-b16'")])
+@pytest.mark.parametrize(
+    "args, needle",
+    [
+        (["extract", "x.png", "--model", "", "--out", "f.npy"], "is empty"),
+        (["convert", "hf-hub:", "out"], "names no repository"),
+        (["attention", "img.png", "--model", "vit-b61", "--out", "m.png"], "Did you mean 'vit-b16'"),
+    ],
+)
 def test_cli_parses_the_model_spec_first(args, needle, tmp_path, monkeypatch, capsys):
     from stp_hub.cli import main
 

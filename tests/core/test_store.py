@@ -88,8 +88,9 @@ def test_bad_entry_names_are_refused(tmp_path):
 # ---------------------------------------------------------------------------- the converted cache
 @pytest.fixture
 def tiny_file(tmp_path):
-    sd = random_state_dict("encoder", seed=41, embed_dim=TINY["embed_dim"], depth=TINY["depth"],
-                           num_heads=TINY["num_heads"])
+    sd = random_state_dict(
+        "encoder", seed=41, embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"]
+    )
     return write_encoder_pth(tmp_path / "tiny_encoder.pth", sd, num_heads=TINY["num_heads"])
 
 

@@ -43,6 +43,7 @@ def tiny_sd():
 # kit modules stay independent of the library
 # ---------------------------------------------------------------------------
 
+
 def test_kit_does_not_import_stp_hub():
     for mod in (pub, ref, hubs):
         src = Path(mod.__file__).read_text()
@@ -57,12 +58,13 @@ def test_kit_does_not_import_stp_hub():
 # layout
 # ---------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("kind,n_tensors,n_params", [("full", 434, 146_336_000), ("encoder", 150, 85_798_656)])
 def test_layout_default_equals_spec(kind, n_tensors, n_params):
     spec = pub.load_spec()
     want = spec["layouts"][kind]
     got = pub.layout_shapes(kind)
-    assert list(got) == list(want)                      # same keys, same order
+    assert list(got) == list(want)  # same keys, same order
     assert {k: list(v) for k, v in got.items()} == want  # same shapes
     assert len(got) == n_tensors == spec["counts"][kind]["tensors"]
     assert pub.count_params(got) == n_params == spec["counts"][kind]["parameters"]
@@ -117,11 +119,12 @@ def test_random_state_dict(tiny_sd):
 # sin-cos table
 # ---------------------------------------------------------------------------
 
+
 def _mae_style_sincos(gh, gw, dim):
     """Independent vectorised version (MAE ``get_2d_sincos_pos_embed`` style)."""
     gy, gx = np.meshgrid(np.arange(gh, dtype=np.float64), np.arange(gw, dtype=np.float64), indexing="ij")
     omega = np.arange(dim // 4, dtype=np.float64) / (dim / 4.0)
-    omega = 1.0 / 10000 ** omega
+    omega = 1.0 / 10000**omega
 
     def one(pos):
         out = np.einsum("m,d->md", pos.reshape(-1), omega)
@@ -144,8 +147,8 @@ def test_sincos_matches_vectorised(dim):
     w = 1.0 / 10000.0 ** (np.arange(q) / q)
     row = t[1 + 2 * 14 + 5]
     np.testing.assert_allclose(row[:q], np.sin(5 * w), atol=1e-7)
-    np.testing.assert_allclose(row[2 * q:3 * q], np.sin(2 * w), atol=1e-7)
-    np.testing.assert_allclose(row[3 * q:], np.cos(2 * w), atol=1e-7)
+    np.testing.assert_allclose(row[2 * q : 3 * q], np.sin(2 * w), atol=1e-7)
+    np.testing.assert_allclose(row[3 * q :], np.cos(2 * w), atol=1e-7)
 
 
 def test_sincos_extends_exactly():
@@ -157,7 +160,7 @@ def test_sincos_extends_exactly():
             np.testing.assert_array_equal(small[1 + i * 14 + j], big[1 + i * 17 + j])
     assert not big[0].any()
     wide = pub.sincos_table(10, 14, 64)
-    np.testing.assert_array_equal(wide[1:], pub.sincos_table(14, 14, 64)[1:1 + 10 * 14])
+    np.testing.assert_array_equal(wide[1:], pub.sincos_table(14, 14, 64)[1 : 1 + 10 * 14])
     assert ref.reference_sincos is pub.sincos_table
 
 
@@ -165,11 +168,14 @@ def test_sincos_extends_exactly():
 # encoder reference vs independent implementations
 # ---------------------------------------------------------------------------
 
+
 @pytest.mark.parametrize("hw", [(224, 224), (160, 224)])
 def test_patch_embed_equals_conv2d(tiny_sd, hw):
     x = torch.randn(2, 3, *hw, generator=torch.Generator().manual_seed(3))
     got = ref.reference_patch_embed(tiny_sd, x)
-    conv = torch.nn.functional.conv2d(x, tiny_sd["patch_embed.proj.weight"], tiny_sd["patch_embed.proj.bias"], stride=16)
+    conv = torch.nn.functional.conv2d(
+        x, tiny_sd["patch_embed.proj.weight"], tiny_sd["patch_embed.proj.bias"], stride=16
+    )
     want = conv.flatten(2).transpose(1, 2)
     assert got.shape == (2, (hw[0] // 16) * (hw[1] // 16), 64)
     torch.testing.assert_close(got, want, rtol=0, atol=1e-5)
@@ -178,9 +184,18 @@ def test_patch_embed_equals_conv2d(tiny_sd, hw):
 def _tiny_timm(img_size, pos_table=None):
     import timm.models.vision_transformer as tvit
 
-    m = tvit.VisionTransformer(img_size=img_size, patch_size=16, embed_dim=TINY["embed_dim"], depth=TINY["depth"],
-                               num_heads=TINY["num_heads"], mlp_ratio=4, qkv_bias=True, num_classes=0,
-                               global_pool="token", class_token=True)
+    m = tvit.VisionTransformer(
+        img_size=img_size,
+        patch_size=16,
+        embed_dim=TINY["embed_dim"],
+        depth=TINY["depth"],
+        num_heads=TINY["num_heads"],
+        mlp_ratio=4,
+        qkv_bias=True,
+        num_classes=0,
+        global_pool="token",
+        class_token=True,
+    )
     return m.eval()
 
 
@@ -234,6 +249,7 @@ def test_reference_cls_matches_timm_vitb_real_size():
 # pre-training reference
 # ---------------------------------------------------------------------------
 
+
 def _pair(n=2, seed=0, hw=(224, 224)):
     g = torch.Generator().manual_seed(seed)
     cur = torch.randn(n, 3, *hw, generator=g)
@@ -278,7 +294,7 @@ def test_pretrain_matches_module_composition(tiny_sd):
     vit.load_state_dict(pub.encoder_keys(sd), strict=True)
 
     def sub(prefix):
-        return {k[len(prefix):]: v for k, v in sd.items() if k.startswith(prefix)}
+        return {k[len(prefix) :]: v for k, v in sd.items() if k.startswith(prefix)}
 
     dec1 = nn.ModuleList([tvit.Block(Dd, Hd, 4.0, qkv_bias=True, norm_layer=ln) for _ in range(2)]).eval()
     dec1.load_state_dict(sub("decoder_blocks_1."), strict=True)
@@ -295,12 +311,18 @@ def test_pretrain_matches_module_composition(tiny_sd):
             s = sub(p)
             for name in ("norm1", "query_norm", "context_norm", "norm2"):
                 getattr(self, name).load_state_dict({"weight": s[f"{name}.weight"], "bias": s[f"{name}.bias"]})
-            self.self_attn.load_state_dict({k[len("self_attn."):]: v for k, v in s.items() if k.startswith("self_attn.")})
-            self.mlp.load_state_dict({k[len("mlp."):]: v for k, v in s.items() if k.startswith("mlp.")})
-            self.mha.load_state_dict({
-                "in_proj_weight": torch.cat([s["cross_attn.q.weight"], s["cross_attn.kv.weight"]]),
-                "in_proj_bias": torch.cat([s["cross_attn.q.bias"], s["cross_attn.kv.bias"]]),
-                "out_proj.weight": s["cross_attn.proj.weight"], "out_proj.bias": s["cross_attn.proj.bias"]})
+            self.self_attn.load_state_dict(
+                {k[len("self_attn.") :]: v for k, v in s.items() if k.startswith("self_attn.")}
+            )
+            self.mlp.load_state_dict({k[len("mlp.") :]: v for k, v in s.items() if k.startswith("mlp.")})
+            self.mha.load_state_dict(
+                {
+                    "in_proj_weight": torch.cat([s["cross_attn.q.weight"], s["cross_attn.kv.weight"]]),
+                    "in_proj_bias": torch.cat([s["cross_attn.q.bias"], s["cross_attn.kv.bias"]]),
+                    "out_proj.weight": s["cross_attn.proj.weight"],
+                    "out_proj.bias": s["cross_attn.proj.bias"],
+                }
+            )
             return self.eval()
 
         def forward(self, x, ctx):
@@ -337,14 +359,18 @@ def test_pretrain_matches_module_composition(tiny_sd):
         x = unshuffle(lin(zc, "decoder_embed_1"), rc)
         for blk in dec1:
             x = blk(x)
-        pc = lin(nn.functional.layer_norm(x, (Dd,), sd["decoder_norm.weight"], sd["decoder_norm.bias"], 1e-6),
-                 "decoder_pred_1")[:, 1:]
+        pc = lin(
+            nn.functional.layer_norm(x, (Dd,), sd["decoder_norm.weight"], sd["decoder_norm.bias"], 1e-6),
+            "decoder_pred_1",
+        )[:, 1:]
         x = unshuffle(lin(zf, "decoder_embed_2"), rf)
         ctx = lin(zc, "decoder_embed_2")
         for blk in dec2:
             x = blk(x, ctx)
-        pf = lin(nn.functional.layer_norm(x, (Dd,), sd["decoder_norm.weight"], sd["decoder_norm.bias"], 1e-6),
-                 "decoder_pred_2")[:, 1:]
+        pf = lin(
+            nn.functional.layer_norm(x, (Dd,), sd["decoder_norm.weight"], sd["decoder_norm.bias"], 1e-6),
+            "decoder_pred_2",
+        )[:, 1:]
         out = ref.reference_pretrain_forward(sd, cur, fut, nc, nf, num_heads=H, dec_heads=Hd)
     assert (out["latent_current"] - zc).abs().max().item() <= 1e-4
     assert (out["pred_current"] - pc).abs().max().item() <= 1e-4
@@ -388,6 +414,7 @@ def test_loss_helper():
 # ---------------------------------------------------------------------------
 # containers
 # ---------------------------------------------------------------------------
+
 
 def test_containers_on_demand_write_only_what_is_asked_and_match_the_eager_writer(tmp_path, tiny_sd):
     eager = pub.write_all_containers(tmp_path / "eager", tiny_sd)
@@ -465,13 +492,15 @@ def test_encoder_pth_vitb_metadata(tmp_path):
     assert pub.arch_of(sd) == dict(embed_dim=768, depth=12, patch=16, num_patches=196)
     enc = torch.load(pub.write_encoder_pth(tmp_path / "e.pth", sd), weights_only=True)
     assert {k: v for k, v in enc.items() if k != "model"} == dict(
-        embed_dim=768, patch_size=16, depth=12, num_heads=12, source_epoch=49, arch="stp_vitb")
+        embed_dim=768, patch_size=16, depth=12, num_heads=12, source_epoch=49, arch="stp_vitb"
+    )
     assert {k: tuple(v.shape) for k, v in enc["model"].items()} == dict(pub.layout_shapes("encoder"))
 
 
 # ---------------------------------------------------------------------------
 # hub stand-in
 # ---------------------------------------------------------------------------
+
 
 def _req(url, method="GET", headers=None):
     r = urllib.request.Request(url, method=method, headers=headers or {})

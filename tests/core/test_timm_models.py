@@ -28,8 +28,12 @@ NAMES = ["stp_vit_base_patch16", "stp_vit_large_patch16", "stp_vit_small_patch16
 
 def _run_parallel(*codes: str) -> list:
     """Fresh interpreters (import order matters), run side by side: each pays timm's import once."""
-    procs = [subprocess.Popen([sys.executable, "-c", c], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                              text=True, cwd=REPO_ROOT) for c in codes]
+    procs = [
+        subprocess.Popen(
+            [sys.executable, "-c", c], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO_ROOT
+        )
+        for c in codes
+    ]
     outs = []
     for p in procs:
         stdout, stderr = p.communicate(timeout=300)
@@ -41,7 +45,8 @@ def _run_parallel(*codes: str) -> list:
 # ---------------------------------------------------------------------------- registration
 @pytest.mark.slow
 def test_registration_is_explicit_and_works_in_either_import_order():
-    later, first = _run_parallel(r"""
+    later, first = _run_parallel(
+        r"""
 import json, sys, time
 hooks = list(sys.meta_path)
 t = time.perf_counter(); import stp_hub; dt = time.perf_counter() - t
@@ -54,7 +59,9 @@ print(json.dumps({"import_s": dt, "heavy": heavy, "before": before, "models": ti
                   "pretrained": timm.list_models("stp_*", pretrained=True),
                   "hook_added": len(sys.meta_path) != len(hooks),
                   "loader": type(timm.__spec__.loader).__name__}))
-""", "import json, timm; import stp_hub.timm_models; print(json.dumps(timm.list_models('stp_*')))")
+""",
+        "import json, timm; import stp_hub.timm_models; print(json.dumps(timm.list_models('stp_*')))",
+    )
     assert later["heavy"] == []  # import stp_hub pulls in neither timm nor torch
     assert later["before"] == [] and not later["hook_added"]
     assert later["models"] == NAMES
@@ -72,8 +79,12 @@ def test_default_cfgs_come_from_the_registry():
     for name, cfg in cfgs.items():
         data = registry.get_variant(timm_models.TIMM_TO_VARIANT[name]).data.to_timm()
         assert {k: getattr(cfg, k) for k in data} == data
-        assert (cfg.crop_pct, cfg.crop_mode, cfg.interpolation, cfg.input_size) == (1.0, "squash", "bicubic",
-                                                                                    (3, 224, 224))
+        assert (cfg.crop_pct, cfg.crop_mode, cfg.interpolation, cfg.input_size) == (
+            1.0,
+            "squash",
+            "bicubic",
+            (3, 224, 224),
+        )
     assert not cfgs["stp_vit_small_patch16"].has_weights and not cfgs["stp_vit_large_patch16"].has_weights
     assert isinstance(timm_models.default_cfgs, dict) and set(timm_models.default_cfgs) == set(NAMES)
 
@@ -101,8 +112,14 @@ def test_transforms_are_squash_224_bicubic_imagenet(tiny_variant):
 
     m = timm.create_model("stp_vit_small_patch16")
     cfg = timm.data.resolve_data_config({}, model=m)
-    assert cfg == {"input_size": (3, 224, 224), "interpolation": "bicubic", "mean": registry.IMAGENET_MEAN,
-                   "std": registry.IMAGENET_STD, "crop_pct": 1.0, "crop_mode": "squash"}
+    assert cfg == {
+        "input_size": (3, 224, 224),
+        "interpolation": "bicubic",
+        "mean": registry.IMAGENET_MEAN,
+        "std": registry.IMAGENET_STD,
+        "crop_pct": 1.0,
+        "crop_mode": "squash",
+    }
     t = timm.data.create_transform(**cfg)
     img = Image.open(REPO_ROOT / "examples/images/coffee.jpg").convert("RGB")
     assert img.size[0] != img.size[1]  # squash, not crop, is what is being checked
@@ -126,8 +143,9 @@ def test_file_overlay_loads_the_full_file_through_load_stp(tiny_variant, tiny_fi
         raise AssertionError("timm's checkpoint filter must not see STP files")
 
     monkeypatch.setattr(vt, "checkpoint_filter_fn", refuse)
-    m = timm.create_model("stp_vit_small_patch16", pretrained=True, num_classes=0,
-                          pretrained_cfg_overlay=dict(file=str(full)))
+    m = timm.create_model(
+        "stp_vit_small_patch16", pretrained=True, num_classes=0, pretrained_cfg_overlay=dict(file=str(full))
+    )
     assert isinstance(m, STPEncoder) and m.is_frozen and not m.training
     assert "mask_token" in sd and m.source_info["container"] == "full"
     x = torch.randn(2, 3, 224, 224, generator=torch.Generator().manual_seed(0))
@@ -152,8 +170,14 @@ def test_num_classes_head_and_frozen_choices(tiny_variant, tiny_files):
     _, _, enc_file = tiny_files
     overlay = dict(file=str(enc_file))
     feat = timm.create_model("stp_vit_small_patch16", pretrained=True, pretrained_cfg_overlay=overlay)
-    clf = timm.create_model("stp_vit_small_patch16", pretrained=True, num_classes=7, pretrained_cfg_overlay=overlay,
-                            drop_path_rate=0.1, drop_rate=0.2)
+    clf = timm.create_model(
+        "stp_vit_small_patch16",
+        pretrained=True,
+        num_classes=7,
+        pretrained_cfg_overlay=overlay,
+        drop_path_rate=0.1,
+        drop_rate=0.2,
+    )
     assert feat.is_frozen and not clf.is_frozen  # a head means fine-tuning
     assert all(p.requires_grad for p in clf.parameters())
     clf.train()
@@ -165,8 +189,9 @@ def test_num_classes_head_and_frozen_choices(tiny_variant, tiny_files):
         assert logits.shape == (3, 7)
         # the head sits on exactly the frozen model's [CLS] feature
         assert torch.allclose(logits, clf.head(feat(x)), atol=1e-6)
-    probe = timm.create_model("stp_vit_small_patch16", pretrained=True, num_classes=7, frozen=True,
-                              pretrained_cfg_overlay=overlay)
+    probe = timm.create_model(
+        "stp_vit_small_patch16", pretrained=True, num_classes=7, frozen=True, pretrained_cfg_overlay=overlay
+    )
     trainable = {n for n, p in probe.named_parameters() if p.requires_grad}
     assert trainable == {"head.weight", "head.bias"}  # a linear probe
 
@@ -177,8 +202,9 @@ def test_features_only_goes_through_timms_builder(tiny_variant, tiny_files):
     from tests.kit.reference import layer_norm, reference_encoder_tokens
 
     sd, _, enc_file = tiny_files
-    m = timm.create_model("stp_vit_small_patch16", pretrained=True, features_only=True,
-                          pretrained_cfg_overlay=dict(file=str(enc_file)))
+    m = timm.create_model(
+        "stp_vit_small_patch16", pretrained=True, features_only=True, pretrained_cfg_overlay=dict(file=str(enc_file))
+    )
     assert isinstance(m, FeatureGetterNet)  # timm's own wrapper, built by build_model_with_cfg
     depth, dim = TINY["depth"], TINY["embed_dim"]
     default = list(range(depth))[-3:]  # timm's ViTs: the last three blocks (all of them here)
@@ -187,8 +213,13 @@ def test_features_only_goes_through_timms_builder(tiny_variant, tiny_files):
     x = torch.randn(2, 3, 64, 96, generator=torch.Generator().manual_seed(3))
     with torch.no_grad():
         maps = m(x)
-        last = timm.create_model("stp_vit_small_patch16", pretrained=True, features_only=True,
-                                 out_indices=(depth - 1,), pretrained_cfg_overlay=dict(file=str(enc_file)))(x)
+        last = timm.create_model(
+            "stp_vit_small_patch16",
+            pretrained=True,
+            features_only=True,
+            out_indices=(depth - 1,),
+            pretrained_cfg_overlay=dict(file=str(enc_file)),
+        )(x)
     assert [tuple(f.shape) for f in maps] == [(2, dim, 4, 6)] * len(default)
     # the last block's map, normed, is the independent reference's patch tokens
     tokens = last[0].flatten(2).transpose(1, 2)
@@ -207,8 +238,9 @@ def test_bad_arguments_are_refused_clearly(tiny_variant):
     with pytest.raises(ValueError, match="in_chans"):
         timm.create_model("stp_vit_small_patch16", in_chans=1)
     with pytest.raises(ValueError, match="hf_hub_filename"):
-        timm.create_model("stp_vit_base_patch16", pretrained=True,
-                          pretrained_cfg_overlay=dict(hf_hub_filename="other.bin"))
+        timm.create_model(
+            "stp_vit_base_patch16", pretrained=True, pretrained_cfg_overlay=dict(hf_hub_filename="other.bin")
+        )
     with pytest.raises(NoPretrainedWeightsError):
         timm.create_model("stp_vit_large_patch16", pretrained=True)
 
@@ -233,7 +265,7 @@ m = timm.create_model("stp_vit_base_patch16", pretrained=True, num_classes=0)
 enc = stp_hub.load_stp("vit-b16")
 cfg = timm.data.resolve_data_config({{}}, model=m)
 tiny = timm.create_model("hf-hub:tester/tiny", pretrained=True)
-x = torch.load({str(tmp_path / 'x.pt')!r})
+x = torch.load({str(tmp_path / "x.pt")!r})
 mixin_published = stp_hub.STPEncoder.from_pretrained("yangjiange/STP")  # the published repo id
 mixin_tiny = stp_hub.STPEncoder.from_pretrained("tester/tiny")  # a repo in stp_hub's format
 with torch.no_grad():
@@ -246,11 +278,14 @@ print(json.dumps({{"cfg": {{k: list(v) if isinstance(v, tuple) else v for k, v i
                   "m_info": m.source_info, "enc_info": enc.source_info, "tiny_hub": tiny.pretrained_cfg["hf_hub_id"],
                   "tiny_dim": tiny.embed_dim}}))
 """
-    files = {"tester/tiny": {n: tiny_dir / n for n in ("config.json", "model.safetensors")},
-             STP_REPO: {"stp_vitb_encoder.pth": enc_file}}
+    files = {
+        "tester/tiny": {n: tiny_dir / n for n in ("config.json", "model.safetensors")},
+        STP_REPO: {"stp_vitb_encoder.pth": enc_file},
+    }
     with FakeHub(files) as hub:
-        r = run_hf_client(code, hub, tmp_path / "hf_home", timeout=600,
-                          extra_env={"STP_HUB_CACHE": str(tmp_path / "stp_cache")})
+        r = run_hf_client(
+            code, hub, tmp_path / "hf_home", timeout=600, extra_env={"STP_HUB_CACHE": str(tmp_path / "stp_cache")}
+        )
         requests = list(hub.requests)
     assert r.returncode == 0, r.stderr
     info = json.loads(r.stdout.strip().splitlines()[-1])
@@ -259,8 +294,14 @@ print(json.dumps({{"cfg": {{k: list(v) if isinstance(v, tuple) else v for k, v i
     ref = reference_cls(sd, x, num_heads=VITB["num_heads"])
     assert torch.allclose(got["timm"], ref, atol=1e-4), (got["timm"] - ref).abs().max()
     assert info["hub"] == ["yangjiange/STP", "stp_vitb_encoder.pth"]
-    assert info["cfg"] == {"input_size": [3, 224, 224], "interpolation": "bicubic", "mean": list(registry.IMAGENET_MEAN),
-                           "std": list(registry.IMAGENET_STD), "crop_pct": 1.0, "crop_mode": "squash"}
+    assert info["cfg"] == {
+        "input_size": [3, 224, 224],
+        "interpolation": "bicubic",
+        "mean": list(registry.IMAGENET_MEAN),
+        "std": list(registry.IMAGENET_STD),
+        "crop_pct": 1.0,
+        "crop_mode": "squash",
+    }
     assert info["frozen"] and not info["training"]
     # one download, verified and converted once; load_stp then read stp_hub's converted copy
     assert requests.count(("GET", f"/{STP_REPO}/resolve/main/stp_vitb_encoder.pth")) == 1

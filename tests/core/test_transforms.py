@@ -48,10 +48,10 @@ FLOAT_PIL_MEAN_ABS, FLOAT_PIL_MAX_ABS = 0.5, 8
 
 @pytest.fixture(scope="module")
 def enc():
-    sd = random_state_dict("encoder", seed=5, embed_dim=TINY["embed_dim"], depth=TINY["depth"],
-                           num_heads=TINY["num_heads"])
-    return build_encoder(ArchConfig(embed_dim=TINY["embed_dim"], depth=TINY["depth"],
-                                    num_heads=TINY["num_heads"]), sd)
+    sd = random_state_dict(
+        "encoder", seed=5, embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"]
+    )
+    return build_encoder(ArchConfig(embed_dim=TINY["embed_dim"], depth=TINY["depth"], num_heads=TINY["num_heads"]), sd)
 
 
 @pytest.fixture(scope="module")
@@ -110,13 +110,17 @@ def test_every_input_kind_equals_the_normalised_tensor(kind, enc, photos224):
     assert (feats - enc(ref)).abs().max().item() <= FEAT_ATOL
 
 
-@pytest.mark.parametrize("single", [
-    lambda a: Image.fromarray(a),
-    lambda a: a,
-    lambda a: torch.from_numpy(a).permute(2, 0, 1),
-    lambda a: torch.from_numpy(a).permute(2, 0, 1)[None],
-    lambda a: torch.from_numpy(a),
-], ids=["pil", "numpy_hwc", "torch_chw", "torch_nchw_1", "torch_hwc"])
+@pytest.mark.parametrize(
+    "single",
+    [
+        lambda a: Image.fromarray(a),
+        lambda a: a,
+        lambda a: torch.from_numpy(a).permute(2, 0, 1),
+        lambda a: torch.from_numpy(a).permute(2, 0, 1)[None],
+        lambda a: torch.from_numpy(a),
+    ],
+    ids=["pil", "numpy_hwc", "torch_chw", "torch_nchw_1", "torch_hwc"],
+)
 def test_a_single_image_is_a_batch_of_one(single, enc, photos224):
     feats = enc.extract(single(photos224[0]))
     assert feats.shape == (1, TINY["embed_dim"])
@@ -156,9 +160,13 @@ def _pil_horizontal_first(photo: np.ndarray) -> np.ndarray:
 @pytest.fixture(scope="module")
 def resize_photos(photos):
     """The three photos plus two portraits (transposed coffee and chelsea)."""
-    return {"astronaut": photos[0], "coffee": photos[1], "chelsea": photos[2],
-            "coffee_portrait": np.ascontiguousarray(photos[1].transpose(1, 0, 2)),
-            "chelsea_portrait": np.ascontiguousarray(photos[2].transpose(1, 0, 2))}
+    return {
+        "astronaut": photos[0],
+        "coffee": photos[1],
+        "chelsea": photos[2],
+        "coffee_portrait": np.ascontiguousarray(photos[1].transpose(1, 0, 2)),
+        "chelsea_portrait": np.ascontiguousarray(photos[2].transpose(1, 0, 2)),
+    }
 
 
 @pytest.mark.parametrize("name", ["astronaut", "coffee", "chelsea", "coffee_portrait", "chelsea_portrait"])
@@ -182,8 +190,7 @@ def test_squash_resize_matches_pil_bicubic(name, enc, resize_photos):
     ref = enc(reference_normalise([pil.astype(np.uint8)]))
     assert _cos(enc.extract(photo), ref) >= (0.9999 if portrait else 0.99999)
     pixels = preprocess(photo)
-    assert (pixels - reference_normalise([pil.astype(np.uint8)])).abs().mean().item() <= (
-        0.02 if portrait else 1e-3)
+    assert (pixels - reference_normalise([pil.astype(np.uint8)])).abs().mean().item() <= (0.02 if portrait else 1e-3)
 
     # the float [0, 1] path, same photo: no uint8 rounding between passes
     f = pre.resize(pre.as_images(torch.from_numpy(photo).permute(2, 0, 1).float() / 255))
@@ -192,12 +199,16 @@ def test_squash_resize_matches_pil_bicubic(name, enc, resize_photos):
     assert _cos(enc.extract(f), ref) >= 0.9999
 
 
-@pytest.mark.parametrize("cfg", [
-    DataConfig(),
-    DataConfig(resize_mode="center_crop"),
-    DataConfig(resize_mode="center_crop", crop_pct=0.875),
-    DataConfig(resize_mode="center_crop", crop_pct=0.9),
-], ids=["squash", "center_crop_1.0", "center_crop_0.875", "center_crop_0.9"])
+@pytest.mark.parametrize(
+    "cfg",
+    [
+        DataConfig(),
+        DataConfig(resize_mode="center_crop"),
+        DataConfig(resize_mode="center_crop", crop_pct=0.875),
+        DataConfig(resize_mode="center_crop", crop_pct=0.9),
+    ],
+    ids=["squash", "center_crop_1.0", "center_crop_0.875", "center_crop_0.9"],
+)
 def test_preprocessor_matches_timms_eval_transform(cfg, resize_photos):
     """``DataConfig.to_timm()`` fed to timm's transform is the reference for both resize modes.
 
@@ -352,11 +363,17 @@ ERRORS = {
     "int32_numpy": (lambda: np.zeros((32, 32, 3), np.int32), ValueError, ["int32"]),
     "bool": (lambda: np.zeros((32, 32, 3), bool), ValueError, ["bool"]),
     "bool_torch": (lambda: torch.zeros(1, 3, 32, 32, dtype=torch.bool), ValueError, ["bool"]),
-    "list_item_is_batch": (lambda: [np.zeros((32, 32, 3), np.uint8), np.zeros((2, 32, 32, 3), np.uint8)],
-                           ValueError, ["item 1", "(2, 32, 32, 3)", "single images"]),
+    "list_item_is_batch": (
+        lambda: [np.zeros((32, 32, 3), np.uint8), np.zeros((2, 32, 32, 3), np.uint8)],
+        ValueError,
+        ["item 1", "(2, 32, 32, 3)", "single images"],
+    ),
     "list_item_1d": (lambda: [np.zeros(7, np.uint8)], ValueError, ["item 0"]),
-    "list_item_bad_dtype": (lambda: [np.zeros((32, 32, 3), np.uint8), np.zeros((32, 32, 3), np.uint16)],
-                            ValueError, ["uint16"]),
+    "list_item_bad_dtype": (
+        lambda: [np.zeros((32, 32, 3), np.uint8), np.zeros((32, 32, 3), np.uint16)],
+        ValueError,
+        ["uint16"],
+    ),
     "list_item_nan": (lambda: [np.full((8, 8, 3), np.nan, np.float32)], ValueError, ["NaN"]),
     "path_string": (lambda: "photo.jpg", TypeError, ["str", "load_image"]),
     "list_of_paths": (lambda: ["photo.jpg"], TypeError, ["item 0", "str", "load_image"]),

@@ -31,8 +31,14 @@ def _pair(**over):
     """timm's ViT and ours with the same weights (ours loads timm's state dict strictly)."""
     kw = {**KW, **over}
     torch.manual_seed(0)
-    ref = tvit.VisionTransformer(num_classes=0, global_pool="token", class_token=True, dynamic_img_size=True,
-                                 norm_layer=partial(nn.LayerNorm, eps=1e-6), **kw).eval()
+    ref = tvit.VisionTransformer(
+        num_classes=0,
+        global_pool="token",
+        class_token=True,
+        dynamic_img_size=True,
+        norm_layer=partial(nn.LayerNorm, eps=1e-6),
+        **kw,
+    ).eval()
     ours = vit.VisionTransformer(num_classes=0, **kw).eval()
     ours.load_state_dict(ref.state_dict(), strict=True)
     return ref, ours
@@ -71,11 +77,17 @@ def test_block_with_attention_mask_matches_timm():
         torch.testing.assert_close(ours(x), ref(x), atol=TOL, rtol=0)
 
 
-@pytest.mark.parametrize("kwargs", [
-    {}, {"indices": 2}, {"indices": [0, -1], "norm": True}, {"output_fmt": "NLC", "return_prefix_tokens": True},
-    {"indices": [1], "stop_early": True, "intermediates_only": True},
-    {"output_dict": True, "return_prefix_tokens": True},
-])
+@pytest.mark.parametrize(
+    "kwargs",
+    [
+        {},
+        {"indices": 2},
+        {"indices": [0, -1], "norm": True},
+        {"output_fmt": "NLC", "return_prefix_tokens": True},
+        {"indices": [1], "stop_early": True, "intermediates_only": True},
+        {"output_dict": True, "return_prefix_tokens": True},
+    ],
+)
 def test_forward_intermediates_match_timm(kwargs):
     ref, ours = _pair(img_size=(64, 96))
     x = torch.randn(2, 3, 64, 96)  # non-square: the NCHW maps are 4x6
@@ -83,8 +95,11 @@ def test_forward_intermediates_match_timm(kwargs):
         got, want = ours.forward_intermediates(x, **kwargs), ref.forward_intermediates(x, **kwargs)
 
     def flat(o):
-        return ([t for k in sorted(o) for t in (o[k] if isinstance(o[k], list) else [o[k]])]
-                if isinstance(o, dict) else list(torch.utils._pytree.tree_leaves(o)))
+        return (
+            [t for k in sorted(o) for t in (o[k] if isinstance(o[k], list) else [o[k]])]
+            if isinstance(o, dict)
+            else list(torch.utils._pytree.tree_leaves(o))
+        )
 
     if isinstance(want, dict):
         assert sorted(got) == sorted(want)
@@ -183,8 +198,9 @@ feat = load_stp(sys.argv[1]).extract(torch.zeros(1, 3, 224, 224, dtype=torch.uin
 print(json.dumps({"shape": list(feat.shape),
                   "heavy": sorted(m for m in ("timm", "torchvision", "torch._dynamo") if m in sys.modules)}))
 """
-    out = subprocess.run([sys.executable, "-c", code, str(tmp_path / "m")], capture_output=True, text=True,
-                         cwd=REPO_ROOT, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", code, str(tmp_path / "m")], capture_output=True, text=True, cwd=REPO_ROOT, timeout=300
+    )
     assert out.returncode == 0, out.stderr
     got = json.loads(out.stdout.strip().splitlines()[-1])
     assert got == {"shape": [1, 32], "heavy": []}

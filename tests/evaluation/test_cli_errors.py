@@ -14,8 +14,14 @@ ROOT = Path(__file__).resolve().parents[2]
 
 def _cli(*args, env=None, pre=""):
     code = f"import sys\n{pre}\nfrom stp_hub.evaluation.cli import main\nsys.exit(main(sys.argv[1:]))"
-    return subprocess.run([sys.executable, "-c", code, *args], capture_output=True, text=True, timeout=240, cwd=ROOT,
-                          env=dict(os.environ, PYTHONPATH=str(ROOT), **(env or {})))
+    return subprocess.run(
+        [sys.executable, "-c", code, *args],
+        capture_output=True,
+        text=True,
+        timeout=240,
+        cwd=ROOT,
+        env=dict(os.environ, PYTHONPATH=str(ROOT), **(env or {})),
+    )
 
 
 def _one_line_error(out, *needles):
@@ -36,28 +42,45 @@ def test_unknown_suite(tmp_path):
 
 @pytest.mark.slow
 def test_unknown_task_suggests_the_v3_name(tmp_path):
-    out = _cli(*RUN, str(tmp_path), "--suite", "metaworld", "--task", "button-press-topdown-v2", env={"MUJOCO_GL": "egl"})
+    out = _cli(
+        *RUN, str(tmp_path), "--suite", "metaworld", "--task", "button-press-topdown-v2", env={"MUJOCO_GL": "egl"}
+    )
     _one_line_error(out, "unknown MetaWorld task", "button-press-topdown-v3")
 
 
 @pytest.mark.slow
 def test_missing_suite_package_names_the_extra(tmp_path):
-    out = _cli(*RUN, str(tmp_path), "--suite", "metaworld", "--task", "button-press-topdown-v3",
-               pre="sys.modules['metaworld'] = None")
+    out = _cli(
+        *RUN,
+        str(tmp_path),
+        "--suite",
+        "metaworld",
+        "--task",
+        "button-press-topdown-v3",
+        pre="sys.modules['metaworld'] = None",
+    )
     _one_line_error(out, "pip install", "stp-hub[eval]")
 
 
 @pytest.mark.slow
 def test_no_gl_names_the_fix(tmp_path):
-    out = _cli(*RUN, str(tmp_path), "--suite", "metaworld", "--task", "button-press-topdown-v3",
-               env={"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"})
+    out = _cli(
+        *RUN,
+        str(tmp_path),
+        "--suite",
+        "metaworld",
+        "--task",
+        "button-press-topdown-v3",
+        env={"MUJOCO_GL": "osmesa", "PYOPENGL_PLATFORM": "osmesa"},
+    )
     _one_line_error(out, "cannot render offscreen", "MUJOCO_GL=egl")
 
 
 @pytest.mark.slow
 def test_an_unsupported_suite_says_so(tmp_path):
-    _one_line_error(_cli(*RUN, str(tmp_path), "--suite", "trifinger", "--task", "move_cube"), "trifinger",
-                    "not supported")
+    _one_line_error(
+        _cli(*RUN, str(tmp_path), "--suite", "trifinger", "--task", "move_cube"), "trifinger", "not supported"
+    )
 
 
 @pytest.mark.slow

@@ -14,11 +14,16 @@ from stp_hub.evaluation.errors import EvaluationError
 
 def _paths(n=2, t=5):
     rng = np.random.default_rng(0)
-    return [{"images": rng.integers(0, 256, (t, 16, 16, 3), dtype=np.uint8),
-             "actions": rng.normal(size=(t, 4)), "observations": rng.normal(size=(t, 39)),
-             "rewards": rng.normal(size=t),
-             "env_infos": {"success": np.arange(t) >= t - 2, "gripper_proprio": rng.normal(size=(t, 4))}}
-            for _ in range(n)]
+    return [
+        {
+            "images": rng.integers(0, 256, (t, 16, 16, 3), dtype=np.uint8),
+            "actions": rng.normal(size=(t, 4)),
+            "observations": rng.normal(size=(t, 39)),
+            "rewards": rng.normal(size=t),
+            "env_infos": {"success": np.arange(t) >= t - 2, "gripper_proprio": rng.normal(size=(t, 4))},
+        }
+        for _ in range(n)
+    ]
 
 
 def test_a_cortexbench_pickle_becomes_episodes(tmp_path):

@@ -11,8 +11,11 @@ from tests.evaluation.test_protocol import _cli
 
 pytestmark = pytest.mark.slow
 
-CASES = [("dm_control", "dmcontrol", "walker-walk"), ("gymnasium_robotics", "adroit", "AdroitHandPen-v1"),
-         ("gymnasium_robotics", "franka-kitchen", "microwave")]
+CASES = [
+    ("dm_control", "dmcontrol", "walker-walk"),
+    ("gymnasium_robotics", "adroit", "AdroitHandPen-v1"),
+    ("gymnasium_robotics", "franka-kitchen", "microwave"),
+]
 
 
 def _make(suite, task, horizon):
@@ -22,8 +25,9 @@ def _make(suite, task, horizon):
     p = get_preset(suite, task)
     make_env, expert = suite_module(suite)
     assert expert is None
-    return make_env(task, camera=p.cameras[0], size=(32, 32), horizon=horizon,
-                    proprio=slice(*p.proprio) if p.proprio else None)
+    return make_env(
+        task, camera=p.cameras[0], size=(32, 32), horizon=horizon, proprio=slice(*p.proprio) if p.proprio else None
+    )
 
 
 @pytest.mark.parametrize("package, suite, task", CASES)
@@ -49,14 +53,41 @@ def test_the_protocol_runs_on_demo_files(package, suite, task, tiny_model, tmp_p
     env = _make(suite, task, horizon=6)
     rng = np.random.default_rng(0)
     try:
-        record_episodes(env, lambda obs, info: rng.uniform(-1, 1, env.action_space.shape), 2, tmp_path / "demos",
-                        progress=False)
+        record_episodes(
+            env, lambda obs, info: rng.uniform(-1, 1, env.action_space.shape), 2, tmp_path / "demos", progress=False
+        )
     finally:
         env.close()
     model = "proprio-only" if suite != "dmcontrol" else str(tiny_model)
-    out = _cli("run", "--suite", suite, "--task", task, "--model", model, "--out", str(tmp_path / "run"),
-               "--demos-from", str(tmp_path / "demos"), "--seeds", "100", "--episodes", "1", "--epochs", "1",
-               "--eval-every", "1", "--horizon", "6", "--size", "32", "32", "--num-envs", "1", "--no-progress")
+    out = _cli(
+        "run",
+        "--suite",
+        suite,
+        "--task",
+        task,
+        "--model",
+        model,
+        "--out",
+        str(tmp_path / "run"),
+        "--demos-from",
+        str(tmp_path / "demos"),
+        "--seeds",
+        "100",
+        "--episodes",
+        "1",
+        "--epochs",
+        "1",
+        "--eval-every",
+        "1",
+        "--horizon",
+        "6",
+        "--size",
+        "32",
+        "32",
+        "--num-envs",
+        "1",
+        "--no-progress",
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     [cell] = json.loads((tmp_path / "run" / "results.json").read_text())["cells"].values()
     assert cell["suite"] == suite and len(cell["success"]) == 1 and np.isfinite(cell["max_success"])

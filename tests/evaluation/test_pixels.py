@@ -82,8 +82,9 @@ def test_an_unknown_camera_names_the_ones_there():
         make("no-such-camera")
 
 
-@pytest.mark.parametrize("task", ["assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3",
-                                  "hammer-v3"])
+@pytest.mark.parametrize(
+    "task", ["assembly-v3", "bin-picking-v3", "button-press-topdown-v3", "drawer-open-v3", "hammer-v3"]
+)
 def test_each_paper_task_builds_with_top_cap2_and_an_expert(task):
     from stp_hub.evaluation.suites import metaworld
 

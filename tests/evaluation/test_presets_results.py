@@ -27,8 +27,16 @@ def test_overrides_replace_only_what_is_given():
 
 
 def _cell(model, seed, success):
-    return {"suite": "metaworld", "task": "t", "model": model, "bc_seed": seed, "base_seed": seed,
-            "epochs": [1, 2], "success": success, "max_success": max(success)}
+    return {
+        "suite": "metaworld",
+        "task": "t",
+        "model": model,
+        "bc_seed": seed,
+        "base_seed": seed,
+        "epochs": [1, 2],
+        "success": success,
+        "max_success": max(success),
+    }
 
 
 def test_summary_table_and_reload(tmp_path):

@@ -16,8 +16,28 @@ from tests.evaluation.conftest import TASK
 
 pytestmark = pytest.mark.slow
 ROOT = Path(__file__).resolve().parents[2]
-SMALL = ["--demos", "3", "--seeds", "100", "200", "--episodes", "2", "--epochs", "2", "--eval-every", "1",
-         "--horizon", "40", "--size", "64", "64", "--fast-render", "--num-envs", "2", "--no-progress"]
+SMALL = [
+    "--demos",
+    "3",
+    "--seeds",
+    "100",
+    "200",
+    "--episodes",
+    "2",
+    "--epochs",
+    "2",
+    "--eval-every",
+    "1",
+    "--horizon",
+    "40",
+    "--size",
+    "64",
+    "64",
+    "--fast-render",
+    "--num-envs",
+    "2",
+    "--no-progress",
+]
 
 
 def _env():
@@ -25,8 +45,14 @@ def _env():
 
 
 def _cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "stp_hub.evaluation", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=ROOT, env=_env())
+    return subprocess.run(
+        [sys.executable, "-m", "stp_hub.evaluation", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=ROOT,
+        env=_env(),
+    )
 
 
 def _numbers(path: Path):
@@ -54,8 +80,14 @@ env = metaworld.make_env("button-press-topdown-v3", size=(32, 32), horizon=5)
 
 def test_render_then_train_in_one_process_does_not_crash():
     """An EGL context, then Adam's first step (triton), in one fresh process: exit 0, not SIGSEGV."""
-    out = subprocess.run([sys.executable, "-c", RENDER_THEN_TRAIN.format(first=WITH_LIBRARY)], capture_output=True,
-                         text=True, timeout=300, cwd=ROOT, env=_env())
+    out = subprocess.run(
+        [sys.executable, "-c", RENDER_THEN_TRAIN.format(first=WITH_LIBRARY)],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        cwd=ROOT,
+        env=_env(),
+    )
     assert out.returncode == 0 and "ok" in out.stdout, out.stderr[-2000:]
 
 
@@ -72,8 +104,21 @@ def test_the_run_is_reproducible_and_resumes_after_a_kill(tiny_model, tmp_path):
     assert (a / "results.md").is_file() and (a / "success.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
     # The same command in another folder, SIGKILLed once its first cell is written, then run again.
-    cmd = [sys.executable, "-m", "stp_hub.evaluation", "run", "--suite", "metaworld", "--task", TASK,
-           "--model", str(tiny_model), "--out", str(b), *SMALL]
+    cmd = [
+        sys.executable,
+        "-m",
+        "stp_hub.evaluation",
+        "run",
+        "--suite",
+        "metaworld",
+        "--task",
+        TASK,
+        "--model",
+        str(tiny_model),
+        "--out",
+        str(b),
+        *SMALL,
+    ]
     proc = subprocess.Popen(cmd, cwd=ROOT, env=_env(), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         deadline = time.time() + 240
@@ -103,8 +148,21 @@ def test_the_run_is_reproducible_and_resumes_after_a_kill(tiny_model, tmp_path):
 
 
 def test_the_proprio_only_baseline_runs(tmp_path):
-    out = _cli("run", "--suite", "metaworld", "--task", TASK, "--model", "proprio-only", "--out", str(tmp_path),
-               *SMALL[:2], "--seeds", "100", *SMALL[5:])
+    out = _cli(
+        "run",
+        "--suite",
+        "metaworld",
+        "--task",
+        TASK,
+        "--model",
+        "proprio-only",
+        "--out",
+        str(tmp_path),
+        *SMALL[:2],
+        "--seeds",
+        "100",
+        *SMALL[5:],
+    )
     assert out.returncode == 0, out.stderr[-3000:]
     cells = json.loads((tmp_path / "results.json").read_text())["cells"]
     assert list(cells) == [f"metaworld/{TASK}/proprio-only/bc100/seed100"]

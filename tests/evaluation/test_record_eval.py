@@ -17,8 +17,9 @@ def _record(out):
 
     env = make("top_cap2", horizon=150)
     try:
-        return record_episodes(env, metaworld.expert(TASK), 3, out, seeds=[10, 11, 12], meta={"task": TASK},
-                               progress=False)
+        return record_episodes(
+            env, metaworld.expert(TASK), 3, out, seeds=[10, 11, 12], meta={"task": TASK}, progress=False
+        )
     finally:
         env.close()
 
@@ -58,6 +59,7 @@ def test_the_envs_success_signal_is_what_is_counted():
     env = make("top_cap2", horizon=150, proprio=slice(0, 39), image=False)  # the full state as "proprio"
     policy = metaworld.expert(TASK)
     try:
+
         def expert(batch):
             return np.stack([policy(None, {"state": s}) for s in batch["proprio"]])
 

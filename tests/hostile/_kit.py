@@ -45,8 +45,13 @@ def tiny_sd(kind: str = "encoder", seed: int = 0, **over):
     return random_state_dict(kind, seed=seed, **{**TINY, **over})
 
 
-def assert_library_error(excinfo: pytest.ExceptionInfo, builtin: Type[BaseException],
-                         needles: Iterable[str] = (), *, cls: Optional[Type[BaseException]] = None) -> str:
+def assert_library_error(
+    excinfo: pytest.ExceptionInfo,
+    builtin: Type[BaseException],
+    needles: Iterable[str] = (),
+    *,
+    cls: Optional[Type[BaseException]] = None,
+) -> str:
     """An STPHubError subclass that also derives from ``builtin``, whose message holds ``needles``."""
     from stp_hub.errors import STPHubError
 
@@ -93,8 +98,15 @@ def run_cli(prog: str, argv: Sequence[str], capsys) -> Tuple[int, str, str]:
 
 def cli_env(**extra: str) -> dict:
     env = {k: v for k, v in os.environ.items() if not k.startswith(("HF_", "STP_HUB_"))}
-    env.update({"HF_HUB_OFFLINE": "1", "HF_HUB_DISABLE_TELEMETRY": "1", "PYTHONUNBUFFERED": "1",
-                "OMP_NUM_THREADS": "1", "TQDM_MININTERVAL": "0"})
+    env.update(
+        {
+            "HF_HUB_OFFLINE": "1",
+            "HF_HUB_DISABLE_TELEMETRY": "1",
+            "PYTHONUNBUFFERED": "1",
+            "OMP_NUM_THREADS": "1",
+            "TQDM_MININTERVAL": "0",
+        }
+    )
     env.update(extra)
     return env
 
@@ -104,11 +116,24 @@ def cli_cmd(prog: str, *argv: str) -> List[str]:
     return [sys.executable, "-m", mod, *argv]
 
 
-def run_cli_subprocess(prog: str, argv: Sequence[str], *, env: Optional[Mapping[str, str]] = None,
-                       timeout: float = 120, cwd: Optional[Path] = None, preexec_fn=None
-                       ) -> subprocess.CompletedProcess:
-    return subprocess.run(cli_cmd(prog, *argv), env=dict(env or cli_env()), capture_output=True, text=True,
-                          timeout=timeout, cwd=str(cwd or REPO_ROOT), preexec_fn=preexec_fn)
+def run_cli_subprocess(
+    prog: str,
+    argv: Sequence[str],
+    *,
+    env: Optional[Mapping[str, str]] = None,
+    timeout: float = 120,
+    cwd: Optional[Path] = None,
+    preexec_fn=None,
+) -> subprocess.CompletedProcess:
+    return subprocess.run(
+        cli_cmd(prog, *argv),
+        env=dict(env or cli_env()),
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=str(cwd or REPO_ROOT),
+        preexec_fn=preexec_fn,
+    )
 
 
 def temp_leftovers(folder: Path) -> List[Path]:

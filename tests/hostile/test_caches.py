@@ -32,7 +32,7 @@ def _flip_a_digest(text: str) -> str:
     """Change one hex digit of the last sha256 recorded in a JSON file (format-agnostic)."""
     m = list(re.finditer(r"[0-9a-f]{64}", text))[-1]
     c = "0" if text[m.start()] != "0" else "1"
-    return text[:m.start()] + c + text[m.start() + 1:]
+    return text[: m.start()] + c + text[m.start() + 1 :]
 
 
 def _flip_in_place(path: Path, at: int, keep_mtime: bool = False) -> None:
@@ -62,13 +62,26 @@ def _load(p, cache, **kw):
 
 CONVERTED = [
     case("weights_bit_flip", "weights", False, {}, expect="hash mismatch detected; entry rebuilt; clean features"),
-    case("weights_bit_flip_mtime_restored_verify_full", "weights", True, {"STP_HUB_VERIFY": "full"},
-         expect="STP_HUB_VERIFY=full re-hashes: detected even with size, mtime and inode unchanged"),
+    case(
+        "weights_bit_flip_mtime_restored_verify_full",
+        "weights",
+        True,
+        {"STP_HUB_VERIFY": "full"},
+        expect="STP_HUB_VERIFY=full re-hashes: detected even with size, mtime and inode unchanged",
+    ),
     case("weights_truncated", "truncate", False, {}, expect="size mismatch detected; rebuilt"),
     case("entry_json_garbage", "entry_garbage", False, {}, expect="unreadable entry.json: entry rebuilt"),
-    case("entry_json_bit_flip", "entry_flip", False, {}, expect="entry.json's recorded hash no longer matches: rebuilt"),
+    case(
+        "entry_json_bit_flip", "entry_flip", False, {}, expect="entry.json's recorded hash no longer matches: rebuilt"
+    ),
     case("entry_json_deleted", "entry_delete", False, {}, expect="entry without its record: rebuilt"),
-    case("weights_replaced_by_other_model", "swap", False, {}, expect="another valid file in the slot: hash mismatch, rebuilt"),
+    case(
+        "weights_replaced_by_other_model",
+        "swap",
+        False,
+        {},
+        expect="another valid file in the slot: hash mismatch, rebuilt",
+    ),
 ]
 
 
@@ -94,8 +107,11 @@ def test_converted_cache_damage_is_detected_and_rebuilt(damage, keep_mtime, env,
         from stp_hub import save_pretrained
 
         other = tmp_path / "other"
-        save_pretrained(_load(write_encoder_pth(tmp_path / "o.pth", tiny_sd(seed=8), num_heads=4), tmp_path / "c2"),
-                        other, card=False)
+        save_pretrained(
+            _load(write_encoder_pth(tmp_path / "o.pth", tiny_sd(seed=8), num_heads=4), tmp_path / "c2"),
+            other,
+            card=False,
+        )
         conv.write_bytes((other / "model.safetensors").read_bytes())
     got = _cls(_load(pth, cache))
     torch.testing.assert_close(got, want, rtol=0, atol=0)
@@ -158,8 +174,12 @@ def _episodes(root: Path, n: int = 3, t: int = 4) -> list:
     out = []
     for i in range(n):
         p = root / f"ep{i}.npz"
-        np.savez(p, images=r.integers(0, 256, (t, 32, 32, 3), dtype=np.uint8),
-                 actions=r.standard_normal((t, 2)).astype(np.float32), proprio=r.standard_normal((t, 3)).astype(np.float32))
+        np.savez(
+            p,
+            images=r.integers(0, 256, (t, 32, 32, 3), dtype=np.uint8),
+            actions=r.standard_normal((t, 2)).astype(np.float32),
+            proprio=r.standard_normal((t, 3)).astype(np.float32),
+        )
         out.append(p)
     return out
 
@@ -245,7 +265,7 @@ def _bad_episode(kind: str, p: Path) -> Path:
     if kind == "corrupt_npz":
         np.savez(p, images=imgs)
         b = bytearray(p.read_bytes())
-        b[len(b) // 2:len(b) // 2 + 64] = b"\0" * 64
+        b[len(b) // 2 : len(b) // 2 + 64] = b"\0" * 64
         p.write_bytes(bytes(b))
     elif kind == "text_npz":
         p.write_text("hello")
@@ -271,9 +291,21 @@ def _bad_episode(kind: str, p: Path) -> Path:
     return p
 
 
-EPISODES = [case(k, k, expect=f"DataFileError-like STPHubError naming the episode ({k.replace('_', ' ')})") for k in
-            ("corrupt_npz", "text_npz", "object_npy", "nan_actions", "inf_proprio", "zero_frames", "gray_frames",
-             "actions_length", "float_frames_255", "truncated_npy")]
+EPISODES = [
+    case(k, k, expect=f"DataFileError-like STPHubError naming the episode ({k.replace('_', ' ')})")
+    for k in (
+        "corrupt_npz",
+        "text_npz",
+        "object_npy",
+        "nan_actions",
+        "inf_proprio",
+        "zero_frames",
+        "gray_frames",
+        "actions_length",
+        "float_frames_255",
+        "truncated_npy",
+    )
+]
 
 
 @pytest.mark.parametrize("kind", EPISODES)

@@ -41,8 +41,9 @@ def _drop(sd, prefix):
 
 def _encoder_pth(tmp_path, sd=None, **meta_over):
     """stp_vitb_encoder.pth's container with some metadata fields overridden."""
-    p = write_encoder_pth(tmp_path / "stp_vitb_encoder.pth", sd if sd is not None else tiny_sd(),
-                          num_heads=TINY["num_heads"])
+    p = write_encoder_pth(
+        tmp_path / "stp_vitb_encoder.pth", sd if sd is not None else tiny_sd(), num_heads=TINY["num_heads"]
+    )
     obj = torch.load(p, weights_only=True)
     obj.update(meta_over)
     torch.save(obj, p)
@@ -51,10 +52,18 @@ def _encoder_pth(tmp_path, sd=None, **meta_over):
 
 # ---------------------------------------------------------------------------- metadata vs tensors
 META = [
-    case("depth_says_more_than_blocks", dict(sd=_drop(tiny_sd(), "blocks.1."), depth=2), ["depth", "blocks.1"],
-         expect="CheckpointError: metadata depth=2 but blocks.1.* missing; names file, field, fix (no 1-block model)"),
-    case("depth_says_less_than_blocks", dict(depth=1), ["depth"],
-         expect="CheckpointError: metadata depth=1 but the file holds 2 blocks"),
+    case(
+        "depth_says_more_than_blocks",
+        dict(sd=_drop(tiny_sd(), "blocks.1."), depth=2),
+        ["depth", "blocks.1"],
+        expect="CheckpointError: metadata depth=2 but blocks.1.* missing; names file, field, fix (no 1-block model)",
+    ),
+    case(
+        "depth_says_less_than_blocks",
+        dict(depth=1),
+        ["depth"],
+        expect="CheckpointError: metadata depth=1 but the file holds 2 blocks",
+    ),
     case("embed_dim_mismatch", dict(embed_dim=128), ["embed_dim", "128"], expect="CheckpointError naming embed_dim"),
     case("patch_size_mismatch", dict(patch_size=8), ["patch_size"], expect="CheckpointError naming patch_size"),
     case("num_heads_not_dividing", dict(num_heads=5), ["num_heads"], expect="CheckpointError naming num_heads"),
@@ -100,11 +109,16 @@ def test_stp_hub_folder_config_contradicting_tensors_is_refused(tmp_path, tiny_m
     assert_library_error(e, ValueError, ["config.json", "depth"])
 
 
-@pytest.mark.parametrize("arch_value", [
-    case("string", "vit-b", expect="CheckpointError: config.json's arch is not an object"),
-    case("zero_heads", {**TINY_ARCH_KW, "num_heads": 0}, expect="CheckpointError naming num_heads in config.json"),
-    case("unknown_field", {**TINY_ARCH_KW, "depth_multiplier": 2}, expect="CheckpointError naming the unknown field"),
-])
+@pytest.mark.parametrize(
+    "arch_value",
+    [
+        case("string", "vit-b", expect="CheckpointError: config.json's arch is not an object"),
+        case("zero_heads", {**TINY_ARCH_KW, "num_heads": 0}, expect="CheckpointError naming num_heads in config.json"),
+        case(
+            "unknown_field", {**TINY_ARCH_KW, "depth_multiplier": 2}, expect="CheckpointError naming the unknown field"
+        ),
+    ],
+)
 def test_stp_hub_folder_invalid_arch_config_is_refused(arch_value, tmp_path, tiny_model_dir):
     import shutil
 
@@ -124,7 +138,7 @@ def test_stp_hub_folder_config_not_json_is_refused(tmp_path, tiny_model_dir):
 
     d = tmp_path / "model"
     shutil.copytree(tiny_model_dir, d)
-    (d / "config.json").write_bytes(b"{\"stp_hub\": \x00\xff")
+    (d / "config.json").write_bytes(b'{"stp_hub": \x00\xff')
     with pytest.raises(ValueError) as e:
         _load(d)
     assert_library_error(e, ValueError, ["config.json"])
@@ -136,29 +150,87 @@ def _bare(tmp_path, sd, name="bare.pth"):
 
 
 LAYOUT = [
-    case("missing_last_block", lambda: _drop(tiny_sd(), "blocks.1."), ["blocks.1"], {},
-         expect="CheckpointError naming the missing blocks.1.* keys"),
-    case("block_gap", lambda: _drop(tiny_sd(depth=3), "blocks.1."), ["blocks.1"], {"depth": 3},
-         expect="CheckpointError naming the missing middle block"),
-    case("missing_norm", lambda: _drop(tiny_sd(), "norm."), ["norm.weight"], {}, expect="CheckpointError naming norm.*"),
-    case("missing_cls_token", lambda: _drop(tiny_sd(), "cls_token"), ["cls_token"], {}, expect="CheckpointError naming cls_token"),
-    case("unexpected_key", lambda: OrderedDict(tiny_sd(), extra_head=torch.zeros(3)), ["extra_head"], {},
-         expect="CheckpointError naming the unexpected key"),
-    case("mis_shaped_qkv", lambda: OrderedDict(tiny_sd(), **{"blocks.0.attn.qkv.weight": torch.zeros(10, 64)}),
-         ["blocks.0.attn.qkv.weight"], {}, expect="CheckpointError naming the mis-shaped key and both shapes"),
-    case("integer_tensor", lambda: OrderedDict(tiny_sd(), **{"norm.weight": torch.ones(64, dtype=torch.int64)}),
-         ["norm.weight", "int64"], {}, expect="CheckpointError: weights must be floating point"),
-    case("learned_pos_embed", lambda: OrderedDict(tiny_sd(), pos_embed=torch.randn(1, 197, 64)), ["pos_embed", "sin-cos"], {},
-         expect="CheckpointError: pos_embed is not the fixed sin-cos table"),
-    case("nan_weight", lambda: OrderedDict(tiny_sd(), **{"blocks.0.mlp.fc1.weight": torch.full((256, 64), float("nan"))}),
-         ["blocks.0.mlp.fc1.weight", "NaN"], {}, expect="CheckpointError naming the non-finite tensor"),
-    case("inf_weight", lambda: OrderedDict(tiny_sd(), **{"norm.bias": torch.full((64,), float("inf"))}),
-         ["norm.bias"], {}, expect="CheckpointError naming the non-finite tensor"),
-    case("one_nan_in_cls", lambda: OrderedDict(tiny_sd(), cls_token=torch.tensor([float("nan")] + [0.0] * 63).view(1, 1, 64)),
-         ["cls_token"], {}, expect="CheckpointError naming cls_token (a single NaN)"),
+    case(
+        "missing_last_block",
+        lambda: _drop(tiny_sd(), "blocks.1."),
+        ["blocks.1"],
+        {},
+        expect="CheckpointError naming the missing blocks.1.* keys",
+    ),
+    case(
+        "block_gap",
+        lambda: _drop(tiny_sd(depth=3), "blocks.1."),
+        ["blocks.1"],
+        {"depth": 3},
+        expect="CheckpointError naming the missing middle block",
+    ),
+    case(
+        "missing_norm", lambda: _drop(tiny_sd(), "norm."), ["norm.weight"], {}, expect="CheckpointError naming norm.*"
+    ),
+    case(
+        "missing_cls_token",
+        lambda: _drop(tiny_sd(), "cls_token"),
+        ["cls_token"],
+        {},
+        expect="CheckpointError naming cls_token",
+    ),
+    case(
+        "unexpected_key",
+        lambda: OrderedDict(tiny_sd(), extra_head=torch.zeros(3)),
+        ["extra_head"],
+        {},
+        expect="CheckpointError naming the unexpected key",
+    ),
+    case(
+        "mis_shaped_qkv",
+        lambda: OrderedDict(tiny_sd(), **{"blocks.0.attn.qkv.weight": torch.zeros(10, 64)}),
+        ["blocks.0.attn.qkv.weight"],
+        {},
+        expect="CheckpointError naming the mis-shaped key and both shapes",
+    ),
+    case(
+        "integer_tensor",
+        lambda: OrderedDict(tiny_sd(), **{"norm.weight": torch.ones(64, dtype=torch.int64)}),
+        ["norm.weight", "int64"],
+        {},
+        expect="CheckpointError: weights must be floating point",
+    ),
+    case(
+        "learned_pos_embed",
+        lambda: OrderedDict(tiny_sd(), pos_embed=torch.randn(1, 197, 64)),
+        ["pos_embed", "sin-cos"],
+        {},
+        expect="CheckpointError: pos_embed is not the fixed sin-cos table",
+    ),
+    case(
+        "nan_weight",
+        lambda: OrderedDict(tiny_sd(), **{"blocks.0.mlp.fc1.weight": torch.full((256, 64), float("nan"))}),
+        ["blocks.0.mlp.fc1.weight", "NaN"],
+        {},
+        expect="CheckpointError naming the non-finite tensor",
+    ),
+    case(
+        "inf_weight",
+        lambda: OrderedDict(tiny_sd(), **{"norm.bias": torch.full((64,), float("inf"))}),
+        ["norm.bias"],
+        {},
+        expect="CheckpointError naming the non-finite tensor",
+    ),
+    case(
+        "one_nan_in_cls",
+        lambda: OrderedDict(tiny_sd(), cls_token=torch.tensor([float("nan")] + [0.0] * 63).view(1, 1, 64)),
+        ["cls_token"],
+        {},
+        expect="CheckpointError naming cls_token (a single NaN)",
+    ),
     case("empty_dict", lambda: OrderedDict(), ["no tensors"], {}, expect="CheckpointError: no tensors"),
-    case("non_tensor_entry", lambda: OrderedDict(tiny_sd(), note="hello"), ["note"], {},
-         expect="CheckpointError naming the non-tensor entry"),
+    case(
+        "non_tensor_entry",
+        lambda: OrderedDict(tiny_sd(), note="hello"),
+        ["note"],
+        {},
+        expect="CheckpointError naming the non-tensor entry",
+    ),
 ]
 
 
@@ -173,7 +245,9 @@ def test_layout_rule_is_enforced_in_pth(make, needles, arch_over, tmp_path):
     _check_layout(_bare(tmp_path, make()), needles, arch_over)
 
 
-@pytest.mark.parametrize("make,needles,arch_over", [c for c in LAYOUT if c.id not in ("empty_dict", "non_tensor_entry")])
+@pytest.mark.parametrize(
+    "make,needles,arch_over", [c for c in LAYOUT if c.id not in ("empty_dict", "non_tensor_entry")]
+)
 def test_layout_rule_is_enforced_in_safetensors(make, needles, arch_over, tmp_path):
     _check_layout(write_safetensors(tmp_path / "w.safetensors", make()), needles, arch_over)
 
@@ -199,11 +273,14 @@ def test_bare_registered_width_missing_last_block_is_not_told_to_shrink(tmp_path
     assert "depth=11" not in msg.replace(" ", ""), msg
 
 
-@pytest.mark.parametrize("dtype", [
-    case("float16", torch.float16, expect="loads; features within fp16 rounding of the float32 file"),
-    case("float64", torch.float64, expect="loads; same features as the float32 file"),
-    case("bfloat16", torch.bfloat16, expect="loads; features within bf16 rounding of the float32 file"),
-])
+@pytest.mark.parametrize(
+    "dtype",
+    [
+        case("float16", torch.float16, expect="loads; features within fp16 rounding of the float32 file"),
+        case("float64", torch.float64, expect="loads; same features as the float32 file"),
+        case("bfloat16", torch.bfloat16, expect="loads; features within bf16 rounding of the float32 file"),
+    ],
+)
 def test_other_float_dtypes_load_like_float32(dtype, tmp_path):
     sd = tiny_sd()
     p32 = _bare(tmp_path, sd, "f32.pth")
@@ -223,7 +300,9 @@ def test_wrapper_prefixes_give_the_same_model(tmp_path):
     wrapped = _bare(tmp_path, OrderedDict((f"module._orig_mod.{k}", v) for k, v in sd.items()), "wrapped.pth")
     x = torch.randn(1, 3, 224, 224, generator=torch.Generator().manual_seed(1))
     with torch.no_grad():
-        torch.testing.assert_close(_load(wrapped, arch=tiny_arch())(x), _load(clean, arch=tiny_arch())(x), rtol=0, atol=0)
+        torch.testing.assert_close(
+            _load(wrapped, arch=tiny_arch())(x), _load(clean, arch=tiny_arch())(x), rtol=0, atol=0
+        )
 
 
 # ---------------------------------------------------------------------------- damaged containers
@@ -240,18 +319,30 @@ DAMAGED = [
     case("pth_random_bytes", "enc.pth", lambda d: os.urandom(4096), expect="CheckpointError: not a checkpoint"),
     case("pth_is_json", "enc.pth", lambda d: b'{"model": {}}', expect="CheckpointError: not a checkpoint"),
     case("safetensors_truncated", "enc.safetensors", lambda d: d[: len(d) // 2], expect="CheckpointError: truncated"),
-    case("safetensors_header_flip", "enc.safetensors", lambda d: _flip(d, 20), expect="CheckpointError: corrupt header"),
-    case("safetensors_huge_header_len", "enc.safetensors", lambda d: (2 ** 62).to_bytes(8, "little") + d[8:],
-         expect="CheckpointError: corrupt header length"),
-    case("safetensors_is_text", "enc.safetensors", lambda d: b"hello world, not tensors" * 4,
-         expect="CheckpointError: not a safetensors file"),
+    case(
+        "safetensors_header_flip", "enc.safetensors", lambda d: _flip(d, 20), expect="CheckpointError: corrupt header"
+    ),
+    case(
+        "safetensors_huge_header_len",
+        "enc.safetensors",
+        lambda d: (2**62).to_bytes(8, "little") + d[8:],
+        expect="CheckpointError: corrupt header length",
+    ),
+    case(
+        "safetensors_is_text",
+        "enc.safetensors",
+        lambda d: b"hello world, not tensors" * 4,
+        expect="CheckpointError: not a safetensors file",
+    ),
 ]
 
 
 @pytest.mark.parametrize("name,damage", DAMAGED)
 def test_damaged_container_is_refused(name, damage, tmp_path):
     sd = tiny_sd()
-    src = _bare(tmp_path, sd, "src.pth") if name.endswith(".pth") else write_safetensors(tmp_path / "src.safetensors", sd)
+    src = (
+        _bare(tmp_path, sd, "src.pth") if name.endswith(".pth") else write_safetensors(tmp_path / "src.safetensors", sd)
+    )
     p = tmp_path / name
     p.write_bytes(damage(src.read_bytes()))
     with pytest.raises(ValueError) as e:
@@ -310,11 +401,28 @@ def _numpy_array(path, marker):
 
 
 PICKLES = [
-    case("zip_os_system", _evil_zip, ["system"], expect="UnsafeCheckpointError: says UNSAFE and names posix.system; nothing runs"),
-    case("legacy_os_system", _evil_legacy, ["system"], expect="UnsafeCheckpointError: legacy format, names posix.system"),
+    case(
+        "zip_os_system",
+        _evil_zip,
+        ["system"],
+        expect="UnsafeCheckpointError: says UNSAFE and names posix.system; nothing runs",
+    ),
+    case(
+        "legacy_os_system", _evil_legacy, ["system"], expect="UnsafeCheckpointError: legacy format, names posix.system"
+    ),
     case("builtins_eval", _evil_eval, ["eval"], expect="UnsafeCheckpointError names builtins.eval"),
-    case("plain_pickle", _evil_plain_pickle, ["system"], expect="UnsafeCheckpointError: a raw pickle file, names the global"),
-    case("whole_nn_module", _whole_module, ["Linear"], expect="UnsafeCheckpointError names torch.nn...Linear; says re-save the state dict"),
+    case(
+        "plain_pickle",
+        _evil_plain_pickle,
+        ["system"],
+        expect="UnsafeCheckpointError: a raw pickle file, names the global",
+    ),
+    case(
+        "whole_nn_module",
+        _whole_module,
+        ["Linear"],
+        expect="UnsafeCheckpointError names torch.nn...Linear; says re-save the state dict",
+    ),
     case("numpy_array", _numpy_array, ["numpy"], expect="UnsafeCheckpointError names the numpy global"),
 ]
 
@@ -377,8 +485,13 @@ def test_convert_onto_a_file(tmp_path, tiny_model_dir):
     assert f.read_text() == "mine"
 
 
-@pytest.mark.parametrize("target", [case("dev_zero", "/dev/zero", expect="InvalidSourceError at once (never hashes an endless device)"),
-                                    case("fifo", "FIFO", expect="InvalidSourceError at once (never blocks on a FIFO)")])
+@pytest.mark.parametrize(
+    "target",
+    [
+        case("dev_zero", "/dev/zero", expect="InvalidSourceError at once (never hashes an endless device)"),
+        case("fifo", "FIFO", expect="InvalidSourceError at once (never blocks on a FIFO)"),
+    ],
+)
 def test_a_device_or_fifo_is_not_a_checkpoint(target, tmp_path):
     import time
 
@@ -394,11 +507,22 @@ def test_a_device_or_fifo_is_not_a_checkpoint(target, tmp_path):
     assert time.monotonic() - t0 < 5
 
 
-@pytest.mark.parametrize("arch_value", [
-    case("depth_str", {**TINY_ARCH_KW, "depth": "two"}, expect="CheckpointError naming the arch metadata (no raw TypeError)"),
-    case("heads_zero", {**TINY_ARCH_KW, "num_heads": 0}, expect="CheckpointError naming the arch metadata (no ZeroDivisionError)"),
-    case("width_float", {**TINY_ARCH_KW, "embed_dim": 64.5}, expect="CheckpointError naming the arch metadata"),
-])
+@pytest.mark.parametrize(
+    "arch_value",
+    [
+        case(
+            "depth_str",
+            {**TINY_ARCH_KW, "depth": "two"},
+            expect="CheckpointError naming the arch metadata (no raw TypeError)",
+        ),
+        case(
+            "heads_zero",
+            {**TINY_ARCH_KW, "num_heads": 0},
+            expect="CheckpointError naming the arch metadata (no ZeroDivisionError)",
+        ),
+        case("width_float", {**TINY_ARCH_KW, "embed_dim": 64.5}, expect="CheckpointError naming the arch metadata"),
+    ],
+)
 def test_safetensors_invalid_arch_metadata_is_refused(arch_value, tmp_path):
     p = write_safetensors(tmp_path / "a.safetensors", tiny_sd(), metadata={"arch": json.dumps(arch_value)})
     with pytest.raises(ValueError) as e:

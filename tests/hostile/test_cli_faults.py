@@ -60,7 +60,9 @@ def _assert_consistent(out: Path, enc) -> dict:
     rec = json.loads(_sidecar(out).read_text())
     feats = np.load(out)
     assert feats.shape[0] == len(rec["files"]) == rec["shape"][0]
-    assert rec.get("features_sha256") == hashlib.sha256(out.read_bytes()).hexdigest(), "sidecar does not name these features"
+    assert rec.get("features_sha256") == hashlib.sha256(out.read_bytes()).hexdigest(), (
+        "sidecar does not name these features"
+    )
     sample = [0, len(rec["files"]) - 1]
     want = enc.extract([load_image(rec["files"][i]) for i in sample])
     np.testing.assert_allclose(feats[sample], want.numpy(), rtol=0, atol=1e-4)
@@ -70,7 +72,12 @@ def _assert_consistent(out: Path, enc) -> dict:
 # ---------------------------------------------------------------------------- in-process argument errors
 ARG_ERRORS = [
     case("batch_size_zero", ["--batch-size", "0"], ["--batch-size"], expect="one line: --batch-size must be >= 1"),
-    case("batch_size_text", ["--batch-size", "many"], ["--batch-size"], expect="one line (argparse's error, no usage block)"),
+    case(
+        "batch_size_text",
+        ["--batch-size", "many"],
+        ["--batch-size"],
+        expect="one line (argparse's error, no usage block)",
+    ),
     case("bad_suffix", ["--out-suffix"], ["--out"], expect="one line: --out must end in .npy/.safetensors/.pt"),
     case("device_banana", ["--device", "banana"], ["banana"], expect="one line naming the device"),
     case("device_cuda_without_cuda", ["--device", "cuda"], ["cuda"], expect="one line: CUDA is not available"),
@@ -103,8 +110,12 @@ OTHER_ERRORS = [
     case("unknown_command", ["frobnicate"], ["frobnicate"], expect="one line naming the command"),
     case("extract_without_out", ["extract", "x.png"], ["--out"], expect="one line: --out is required"),
     case("info_unknown_model", ["info", "vit-q99"], ["vit-q99"], expect="one line with a did-you-mean"),
-    case("convert_missing_src", ["convert", "/nonexistent/enc.pth", "DST"], ["/nonexistent/enc.pth"],
-         expect="one line naming the missing file"),
+    case(
+        "convert_missing_src",
+        ["convert", "/nonexistent/enc.pth", "DST"],
+        ["/nonexistent/enc.pth"],
+        expect="one line naming the missing file",
+    ),
 ]
 
 
@@ -116,13 +127,25 @@ def test_other_command_errors_are_one_line(argv, needles, tmp_path, capsys):
 
 
 PRETRAIN_ERRORS = [
-    case("train_missing_data", ["train", "--data", "/nonexistent/demos", "--out", "RUN", "--arch", "tiny"],
-         ["/nonexistent/demos"], expect="stp-pretrain: one line naming the data path"),
+    case(
+        "train_missing_data",
+        ["train", "--data", "/nonexistent/demos", "--out", "RUN", "--arch", "tiny"],
+        ["/nonexistent/demos"],
+        expect="stp-pretrain: one line naming the data path",
+    ),
     case("unknown_option", ["train", "--frobnicate"], ["--frobnicate"], expect="stp-pretrain: one line (argparse)"),
-    case("export_missing_run", ["export", "/nonexistent/run", "OUT"], ["/nonexistent/run"],
-         expect="stp-pretrain: one line naming the run"),
-    case("resume_missing", ["train", "--resume", "/nonexistent/run"], ["/nonexistent/run"],
-         expect="stp-pretrain: one line naming the run"),
+    case(
+        "export_missing_run",
+        ["export", "/nonexistent/run", "OUT"],
+        ["/nonexistent/run"],
+        expect="stp-pretrain: one line naming the run",
+    ),
+    case(
+        "resume_missing",
+        ["train", "--resume", "/nonexistent/run"],
+        ["/nonexistent/run"],
+        expect="stp-pretrain: one line naming the run",
+    ),
 ]
 
 
@@ -135,12 +158,24 @@ def test_pretrain_cli_errors_are_one_line(argv, needles, tmp_path, capsys):
 
 EVAL_ERRORS = [
     case("no_command", [], ["COMMAND", "required"], expect="stp-eval: one line (argparse), no usage block"),
-    case("unknown_suite", ["run", "--suite", "pong", "--task", "x", "--model", "vit-b16", "--out", "OUT"], ["pong"],
-         expect="stp-eval: one line naming the suite"),
-    case("bad_int", ["run", "--suite", "metaworld", "--task", "x", "--model", "m", "--out", "OUT", "--epochs", "ten"],
-         ["--epochs"], expect="stp-eval: one line naming the option"),
-    case("report_missing", ["report", "/nonexistent/run"], ["/nonexistent/run"],
-         expect="stp-eval: one line naming the missing run"),
+    case(
+        "unknown_suite",
+        ["run", "--suite", "pong", "--task", "x", "--model", "vit-b16", "--out", "OUT"],
+        ["pong"],
+        expect="stp-eval: one line naming the suite",
+    ),
+    case(
+        "bad_int",
+        ["run", "--suite", "metaworld", "--task", "x", "--model", "m", "--out", "OUT", "--epochs", "ten"],
+        ["--epochs"],
+        expect="stp-eval: one line naming the option",
+    ),
+    case(
+        "report_missing",
+        ["report", "/nonexistent/run"],
+        ["/nonexistent/run"],
+        expect="stp-eval: one line naming the missing run",
+    ),
 ]
 
 
@@ -165,8 +200,9 @@ def test_existing_output_is_never_overwritten_without_force(tmp_path, tiny_model
 def test_output_that_is_a_directory(tmp_path, tiny_model_dir, capsys):
     imgs = _images(tmp_path / "imgs", 2)
     (tmp_path / "o.npy").mkdir()
-    rc, _, err = run_cli("stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(tmp_path / "o.npy"),
-                                             "--quiet", "--force"), capsys)
+    rc, _, err = run_cli(
+        "stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(tmp_path / "o.npy"), "--quiet", "--force"), capsys
+    )
     assert_one_line_error(rc, err, "stp-hub", ["o.npy"])
 
 
@@ -174,8 +210,9 @@ def test_output_that_is_a_directory(tmp_path, tiny_model_dir, capsys):
 def test_output_parent_is_a_file(tmp_path, tiny_model_dir, capsys):
     imgs = _images(tmp_path / "imgs", 2)
     (tmp_path / "f").write_text("x")
-    rc, _, err = run_cli("stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(tmp_path / "f" / "o.npy"),
-                                             "--quiet"), capsys)
+    rc, _, err = run_cli(
+        "stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(tmp_path / "f" / "o.npy"), "--quiet"), capsys
+    )
     assert_one_line_error(rc, err, "stp-hub", ["f"])
 
 
@@ -194,9 +231,14 @@ def test_unwritable_output_folder(tmp_path, tiny_model_dir, capsys):
     assert not target.exists()
 
 
-@pytest.mark.parametrize("fmt", [case("npy", ".npy", expect="features + file order; sidecar names the features' sha256"),
-                                 case("safetensors", ".safetensors", expect="features + file order in one file"),
-                                 case("pt", ".pt", expect="features + file order in one file")])
+@pytest.mark.parametrize(
+    "fmt",
+    [
+        case("npy", ".npy", expect="features + file order; sidecar names the features' sha256"),
+        case("safetensors", ".safetensors", expect="features + file order in one file"),
+        case("pt", ".pt", expect="features + file order in one file"),
+    ],
+)
 def test_extract_output_holds_features_and_order_together(fmt, tmp_path, tiny_model_dir, tiny_enc, capsys):
     from stp_hub.transforms import load_image
 
@@ -230,7 +272,9 @@ def test_stale_temp_files_are_cleaned(tmp_path, tiny_model_dir, capsys):
     stale = [tmp_path / f".o.npy.{pid}.1.tmp", tmp_path / f".o.npy.json.{pid}.1.tmp"]
     for s in stale:
         s.write_bytes(b"half")
-    rc, _, err = run_cli("stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(tmp_path / "o.npy"), "--quiet"), capsys)
+    rc, _, err = run_cli(
+        "stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(tmp_path / "o.npy"), "--quiet"), capsys
+    )
     assert rc == 0, err
     assert not any(s.exists() for s in stale)
 
@@ -243,16 +287,20 @@ def _env(tmp_path):
 def _limit_file_size(nbytes):
     def set_limit():
         resource.setrlimit(resource.RLIMIT_FSIZE, (nbytes, nbytes))
+
     return set_limit
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("existing,suffix", [
-    case("fresh", False, ".npy", expect="full disk: one line, no output, no temp file"),
-    case("over_old_pair", True, ".npy", expect="full disk with --force: the old pair is intact"),
-    case("safetensors", False, ".safetensors", expect="full disk, .safetensors: one line (no raw SafetensorError)"),
-    case("pt", False, ".pt", expect="full disk, .pt: one line, no output"),
-])
+@pytest.mark.parametrize(
+    "existing,suffix",
+    [
+        case("fresh", False, ".npy", expect="full disk: one line, no output, no temp file"),
+        case("over_old_pair", True, ".npy", expect="full disk with --force: the old pair is intact"),
+        case("safetensors", False, ".safetensors", expect="full disk, .safetensors: one line (no raw SafetensorError)"),
+        case("pt", False, ".pt", expect="full disk, .pt: one line, no output"),
+    ],
+)
 def test_full_disk(existing, suffix, tmp_path, tiny_model_dir):
     imgs = _images(tmp_path / "imgs", 3)
     out = tmp_path / f"o{suffix}"
@@ -289,9 +337,14 @@ def _reading_images(pid: int, prefix: str) -> bool:
 
 @pytest.mark.slow
 @pytest.mark.skipif(not Path("/proc/self/fd").is_dir(), reason="needs /proc to see the run reading its inputs")
-@pytest.mark.parametrize("sig", [case("SIGINT", signal.SIGINT, expect="exit 130, one stp-hub line, no output, no temp"),
-                                 case("SIGTERM", signal.SIGTERM, expect="exit 143, one stp-hub line, no output, no temp"),
-                                 case("SIGKILL", signal.SIGKILL, expect="no output that looks complete; the rerun cleans up")])
+@pytest.mark.parametrize(
+    "sig",
+    [
+        case("SIGINT", signal.SIGINT, expect="exit 130, one stp-hub line, no output, no temp"),
+        case("SIGTERM", signal.SIGTERM, expect="exit 143, one stp-hub line, no output, no temp"),
+        case("SIGKILL", signal.SIGKILL, expect="no output that looks complete; the rerun cleans up"),
+    ],
+)
 def test_signal_mid_extract(sig, tmp_path, tiny_model_dir, tiny_enc):
     out = tmp_path / "o.npy"
     proc = _start_slow_extract(tmp_path, tiny_model_dir, out, n=60, size=(2000, 2000), batch=2)
@@ -313,8 +366,9 @@ def test_signal_mid_extract(sig, tmp_path, tiny_model_dir, tiny_enc):
     imgs = tmp_path / "imgs_img"
     for p in sorted(imgs.iterdir())[2:]:
         p.unlink()
-    again = run_cli_subprocess("stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(out), "--quiet"),
-                               env=_env(tmp_path))
+    again = run_cli_subprocess(
+        "stp-hub", _extract(tiny_model_dir, str(imgs), "--out", str(out), "--quiet"), env=_env(tmp_path)
+    )
     assert again.returncode == 0, again.stderr
     assert temp_leftovers(tmp_path) == []
     _assert_consistent(out, tiny_enc)
@@ -339,6 +393,9 @@ def test_two_concurrent_extracts_to_one_output(tmp_path, tiny_model_dir, tiny_en
 @outcome("pretrain train on a folder with no episodes: one line")
 def test_pretrain_train_on_an_empty_folder(tmp_path, capsys):
     (tmp_path / "demos").mkdir()
-    rc, _, err = run_cli("stp-pretrain", ["train", "--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"),
-                                          "--arch", "tiny", "--no-progress"], capsys)
+    rc, _, err = run_cli(
+        "stp-pretrain",
+        ["train", "--data", str(tmp_path / "demos"), "--out", str(tmp_path / "run"), "--arch", "tiny", "--no-progress"],
+        capsys,
+    )
     assert_one_line_error(rc, err, "stp-pretrain", [str(tmp_path / "demos")])

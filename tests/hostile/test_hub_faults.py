@@ -58,8 +58,13 @@ def _run(endpoint_hub, hf_home, stp_cache, spec="vit-b16", kw=None, env=None, ti
         else:
             full_env[k] = v
     t0 = time.monotonic()
-    proc = subprocess.run([sys.executable, "-c", LOAD, spec, json.dumps(kw if kw is not None else {"arch": ARCH})],
-                          env=full_env, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run(
+        [sys.executable, "-c", LOAD, spec, json.dumps(kw if kw is not None else {"arch": ARCH})],
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
     wall = time.monotonic() - t0
     lines = [ln for ln in proc.stdout.splitlines() if ln.startswith("{")]
     assert lines, f"no result (rc={proc.returncode}):\n{proc.stdout}\n{proc.stderr[-3000:]}"
@@ -137,8 +142,9 @@ def _assert_offline_paragraph(out, bound):
 
 @pytest.fixture(scope="module")
 def tiny_pth(tmp_path_factory):
-    return write_encoder_pth(tmp_path_factory.mktemp("hubw") / "stp_vitb_encoder.pth", tiny_sd(seed=11),
-                             num_heads=TINY["num_heads"])
+    return write_encoder_pth(
+        tmp_path_factory.mktemp("hubw") / "stp_vitb_encoder.pth", tiny_sd(seed=11), num_heads=TINY["num_heads"]
+    )
 
 
 @pytest.fixture(scope="module")
@@ -160,8 +166,13 @@ def test_closed_port(tmp_path):
 def test_black_hole_with_default_timeouts(tmp_path):
     hole = BlackHole()
     try:
-        out = _run(_Endpoint(hole.url), tmp_path / "hf", tmp_path / "stp",
-                   env={"HF_HUB_ETAG_TIMEOUT": None, "HF_HUB_DOWNLOAD_TIMEOUT": None}, timeout=200)
+        out = _run(
+            _Endpoint(hole.url),
+            tmp_path / "hf",
+            tmp_path / "stp",
+            env={"HF_HUB_ETAG_TIMEOUT": None, "HF_HUB_DOWNLOAD_TIMEOUT": None},
+            timeout=200,
+        )
     finally:
         hole.close()
     _assert_offline_paragraph(out, 30)
@@ -171,8 +182,15 @@ def test_black_hole_with_default_timeouts(tmp_path):
 def test_black_hole_hf_hub_source(tmp_path):
     hole = BlackHole()
     try:
-        out = _run(_Endpoint(hole.url), tmp_path / "hf", tmp_path / "stp", spec=f"hf-hub:{OWN}", kw={},
-                   env={"HF_HUB_ETAG_TIMEOUT": "2"}, timeout=200)
+        out = _run(
+            _Endpoint(hole.url),
+            tmp_path / "hf",
+            tmp_path / "stp",
+            spec=f"hf-hub:{OWN}",
+            kw={},
+            env={"HF_HUB_ETAG_TIMEOUT": "2"},
+            timeout=200,
+        )
     finally:
         hole.close()
     _assert_offline_paragraph(out, 15)
@@ -250,7 +268,13 @@ def test_hf_hub_source_corrupted(tmp_path, tiny_repo):
     data = (tiny_repo / "model.safetensors").read_bytes()
     bad = bytearray(data)
     bad[-50] ^= 0xFF
-    with FakeHub({OWN: {"config.json": tiny_repo / "config.json",
-                        "model.safetensors": HubFile(tiny_repo / "model.safetensors", serve=bytes(bad))}}) as hub:
+    with FakeHub(
+        {
+            OWN: {
+                "config.json": tiny_repo / "config.json",
+                "model.safetensors": HubFile(tiny_repo / "model.safetensors", serve=bytes(bad)),
+            }
+        }
+    ) as hub:
         out = _run(hub, tmp_path / "hf", tmp_path / "stp", spec=f"hf-hub:{OWN}", kw={})
     assert out["rc"] == 3 and "corrupt" in out["message"].lower(), out

@@ -32,8 +32,12 @@ def _png_chunk(kind: bytes, data: bytes) -> bytes:
 def _png_header_only(w: int, h: int) -> bytes:
     """A PNG that claims w x h pixels (8-bit RGB) but carries one tiny IDAT: a decompression-bomb header."""
     ihdr = struct.pack(">IIBBBBB", w, h, 8, 2, 0, 0, 0)
-    return (b"\x89PNG\r\n\x1a\n" + _png_chunk(b"IHDR", ihdr) + _png_chunk(b"IDAT", zlib.compress(b"\0" * 64))
-            + _png_chunk(b"IEND", b""))
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + _png_chunk(b"IHDR", ihdr)
+        + _png_chunk(b"IDAT", zlib.compress(b"\0" * 64))
+        + _png_chunk(b"IEND", b"")
+    )
 
 
 def _save(img: Image.Image, fmt: str, **kw) -> bytes:
@@ -64,34 +68,100 @@ def _gray3(a: np.ndarray) -> np.ndarray:
 
 # name, file bytes, expected RGB uint8 array (equal-features cases)
 READABLE = [
-    case("png16_gray", "g16.png", lambda: _save(Image.fromarray(_gray16()), "PNG"), lambda: _gray3(GRAY),
-         expect="16-bit grey scaled to 8 bits (not clipped to white)"),
-    case("tiff_I16", "g16.tif", lambda: _save(Image.fromarray(_gray16()), "TIFF"), lambda: _gray3(GRAY),
-         expect="I;16 TIFF scaled to 8 bits"),
-    case("tiff_F_unit_range", "f.tif", lambda: _save(Image.fromarray(GRAY.astype(np.float32) / 255), "TIFF"),
-         lambda: _gray3(GRAY), expect="float TIFF in [0, 1] read as [0, 1] (not all black)"),
-    case("png_1bit", "b.png", lambda: _save(Image.fromarray(GRAY > 127).convert("1"), "PNG"),
-         lambda: _gray3(np.where(GRAY > 127, 255, 0).astype(np.uint8)), expect="1-bit read as 0/255"),
-    case("png_palette", "p.png", lambda: _save(Image.fromarray(RGB).quantize(64), "PNG"),
-         lambda: np.asarray(Image.fromarray(RGB).quantize(64).convert("RGB")), expect="palette expanded"),
-    case("png_LA", "la.png", lambda: _save(Image.fromarray(np.stack([GRAY, GRAY // 2], -1), "LA"), "PNG"),
-         lambda: _gray3(GRAY), expect="alpha dropped"),
-    case("png_RGBA", "rgba.png", lambda: _save(Image.fromarray(np.concatenate([RGB, GRAY[..., None]], -1)), "PNG"),
-         lambda: RGB, expect="alpha dropped"),
-    case("jpeg_CMYK", "cmyk.jpg", lambda: _save(Image.fromarray(RGB).convert("CMYK"), "JPEG", quality=100),
-         lambda: np.asarray(Image.open(io.BytesIO(_save(Image.fromarray(RGB).convert("CMYK"), "JPEG", quality=100))).convert("RGB")),
-         expect="CMYK converted to RGB"),
-    case("exif_orientation_6", "rot.png", _exif_rotated_jpeg, lambda: np.ascontiguousarray(np.rot90(RGB, -1)),
-         expect="EXIF orientation applied (the image as displayed)"),
-    case("png_named_jpg", "really_png.jpg", lambda: _save(Image.fromarray(RGB), "PNG"), lambda: RGB,
-         expect="format detected from content, not the name"),
-    case("one_pixel", "tiny.png", lambda: _save(Image.fromarray(RGB[:1, :1]), "PNG"), lambda: RGB[:1, :1],
-         expect="1x1 image resized like its array"),
-    case("long_thin", "thin.png", lambda: _save(Image.fromarray(np.repeat(RGB[:1], 1, 0)), "PNG"), lambda: RGB[:1],
-         expect="1x56 image resized like its array"),
+    case(
+        "png16_gray",
+        "g16.png",
+        lambda: _save(Image.fromarray(_gray16()), "PNG"),
+        lambda: _gray3(GRAY),
+        expect="16-bit grey scaled to 8 bits (not clipped to white)",
+    ),
+    case(
+        "tiff_I16",
+        "g16.tif",
+        lambda: _save(Image.fromarray(_gray16()), "TIFF"),
+        lambda: _gray3(GRAY),
+        expect="I;16 TIFF scaled to 8 bits",
+    ),
+    case(
+        "tiff_F_unit_range",
+        "f.tif",
+        lambda: _save(Image.fromarray(GRAY.astype(np.float32) / 255), "TIFF"),
+        lambda: _gray3(GRAY),
+        expect="float TIFF in [0, 1] read as [0, 1] (not all black)",
+    ),
+    case(
+        "png_1bit",
+        "b.png",
+        lambda: _save(Image.fromarray(GRAY > 127).convert("1"), "PNG"),
+        lambda: _gray3(np.where(GRAY > 127, 255, 0).astype(np.uint8)),
+        expect="1-bit read as 0/255",
+    ),
+    case(
+        "png_palette",
+        "p.png",
+        lambda: _save(Image.fromarray(RGB).quantize(64), "PNG"),
+        lambda: np.asarray(Image.fromarray(RGB).quantize(64).convert("RGB")),
+        expect="palette expanded",
+    ),
+    case(
+        "png_LA",
+        "la.png",
+        lambda: _save(Image.fromarray(np.stack([GRAY, GRAY // 2], -1), "LA"), "PNG"),
+        lambda: _gray3(GRAY),
+        expect="alpha dropped",
+    ),
+    case(
+        "png_RGBA",
+        "rgba.png",
+        lambda: _save(Image.fromarray(np.concatenate([RGB, GRAY[..., None]], -1)), "PNG"),
+        lambda: RGB,
+        expect="alpha dropped",
+    ),
+    case(
+        "jpeg_CMYK",
+        "cmyk.jpg",
+        lambda: _save(Image.fromarray(RGB).convert("CMYK"), "JPEG", quality=100),
+        lambda: np.asarray(
+            Image.open(io.BytesIO(_save(Image.fromarray(RGB).convert("CMYK"), "JPEG", quality=100))).convert("RGB")
+        ),
+        expect="CMYK converted to RGB",
+    ),
+    case(
+        "exif_orientation_6",
+        "rot.png",
+        _exif_rotated_jpeg,
+        lambda: np.ascontiguousarray(np.rot90(RGB, -1)),
+        expect="EXIF orientation applied (the image as displayed)",
+    ),
+    case(
+        "png_named_jpg",
+        "really_png.jpg",
+        lambda: _save(Image.fromarray(RGB), "PNG"),
+        lambda: RGB,
+        expect="format detected from content, not the name",
+    ),
+    case(
+        "one_pixel",
+        "tiny.png",
+        lambda: _save(Image.fromarray(RGB[:1, :1]), "PNG"),
+        lambda: RGB[:1, :1],
+        expect="1x1 image resized like its array",
+    ),
+    case(
+        "long_thin",
+        "thin.png",
+        lambda: _save(Image.fromarray(np.repeat(RGB[:1], 1, 0)), "PNG"),
+        lambda: RGB[:1],
+        expect="1x56 image resized like its array",
+    ),
     case("bmp", "x.bmp", lambda: _save(Image.fromarray(RGB), "BMP"), lambda: RGB, expect="read like the PNG"),
-    case("webp_lossless", "x.webp", lambda: _save(Image.fromarray(RGB), "WEBP", lossless=True), lambda: RGB,
-         expect="read like the PNG"),
+    case(
+        "webp_lossless",
+        "x.webp",
+        lambda: _save(Image.fromarray(RGB), "WEBP", lossless=True),
+        lambda: RGB,
+        expect="read like the PNG",
+    ),
 ]
 
 
@@ -111,25 +181,70 @@ def test_readable_image_file_gives_clean_features(name, make, want, tmp_path, ti
 
 
 UNREADABLE = [
-    case("text_named_png", "notes.png", lambda: b"this is not an image\n" * 10, ["notes.png"],
-         expect="DataFileError naming the file"),
+    case(
+        "text_named_png",
+        "notes.png",
+        lambda: b"this is not an image\n" * 10,
+        ["notes.png"],
+        expect="DataFileError naming the file",
+    ),
     case("empty_jpg", "empty.jpg", lambda: b"", ["empty.jpg"], expect="DataFileError naming the file"),
-    case("truncated_png", "cut.png", lambda: _save(Image.fromarray(RGB), "PNG")[:200], ["cut.png"],
-         expect="DataFileError naming the truncated file"),
-    case("truncated_jpeg", "cut.jpg", lambda: _save(Image.fromarray(RGB), "JPEG")[:300], ["cut.jpg"],
-         expect="DataFileError naming the truncated file"),
-    case("bomb_header", "bomb.png", lambda: _png_header_only(40000, 40000), ["bomb.png", "pixels"],
-         expect="DataFileError: decompression bomb refused before decoding"),
-    case("bomb_warning_size", "big.png", lambda: _png_header_only(10000, 9000), ["big.png", "pixels"],
-         expect="DataFileError: above PIL's pixel limit is refused, not decoded"),
-    case("animated_gif", "anim.gif", lambda: _animated("GIF"), ["anim.gif", "frames"],
-         expect="DataFileError: animated image is ambiguous (which frame?)"),
-    case("animated_png", "anim.png", lambda: _animated("PNG"), ["anim.png", "frames"],
-         expect="DataFileError: animated PNG is ambiguous"),
-    case("zero_width_header", "zero.png", lambda: _png_header_only(0, 10), ["zero.png"],
-         expect="DataFileError naming the file"),
-    case("pdf_named_jpg", "doc.jpg", lambda: b"%PDF-1.4\n%\xe2\xe3\xcf\xd3\n1 0 obj\n<<>>\nendobj\n", ["doc.jpg"],
-         expect="DataFileError naming the file"),
+    case(
+        "truncated_png",
+        "cut.png",
+        lambda: _save(Image.fromarray(RGB), "PNG")[:200],
+        ["cut.png"],
+        expect="DataFileError naming the truncated file",
+    ),
+    case(
+        "truncated_jpeg",
+        "cut.jpg",
+        lambda: _save(Image.fromarray(RGB), "JPEG")[:300],
+        ["cut.jpg"],
+        expect="DataFileError naming the truncated file",
+    ),
+    case(
+        "bomb_header",
+        "bomb.png",
+        lambda: _png_header_only(40000, 40000),
+        ["bomb.png", "pixels"],
+        expect="DataFileError: decompression bomb refused before decoding",
+    ),
+    case(
+        "bomb_warning_size",
+        "big.png",
+        lambda: _png_header_only(10000, 9000),
+        ["big.png", "pixels"],
+        expect="DataFileError: above PIL's pixel limit is refused, not decoded",
+    ),
+    case(
+        "animated_gif",
+        "anim.gif",
+        lambda: _animated("GIF"),
+        ["anim.gif", "frames"],
+        expect="DataFileError: animated image is ambiguous (which frame?)",
+    ),
+    case(
+        "animated_png",
+        "anim.png",
+        lambda: _animated("PNG"),
+        ["anim.png", "frames"],
+        expect="DataFileError: animated PNG is ambiguous",
+    ),
+    case(
+        "zero_width_header",
+        "zero.png",
+        lambda: _png_header_only(0, 10),
+        ["zero.png"],
+        expect="DataFileError naming the file",
+    ),
+    case(
+        "pdf_named_jpg",
+        "doc.jpg",
+        lambda: b"%PDF-1.4\n%\xe2\xe3\xcf\xd3\n1 0 obj\n<<>>\nendobj\n",
+        ["doc.jpg"],
+        expect="DataFileError naming the file",
+    ),
 ]
 
 
@@ -164,14 +279,17 @@ def test_directory_named_like_an_image_is_a_clear_error(tmp_path):
 
 
 @pytest.mark.parametrize("name,make,needles", [UNREADABLE[0], UNREADABLE[2], UNREADABLE[4], UNREADABLE[6]])
-def test_cli_extract_of_a_bad_image_is_one_line_and_writes_nothing(name, make, needles, tmp_path, tiny_model_dir, capsys):
+def test_cli_extract_of_a_bad_image_is_one_line_and_writes_nothing(
+    name, make, needles, tmp_path, tiny_model_dir, capsys
+):
     folder = tmp_path / "imgs"
     folder.mkdir()
     Image.fromarray(RGB).save(folder / "a_good.png")
     (folder / name).write_bytes(make())
     out = tmp_path / "o.npy"
-    rc, _, err = run_cli("stp-hub", ["extract", str(folder), "--model", str(tiny_model_dir), "--out", str(out),
-                                     "--quiet"], capsys)
+    rc, _, err = run_cli(
+        "stp-hub", ["extract", str(folder), "--model", str(tiny_model_dir), "--out", str(out), "--quiet"], capsys
+    )
     assert_one_line_error(rc, err, "stp-hub", needles)
     assert not out.exists() and not Path(str(out) + ".json").exists()
     assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []

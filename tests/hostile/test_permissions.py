@@ -39,8 +39,11 @@ def test_save_pretrained_and_convert_honour_the_umask(umask, tmp_path, capsys):
     """config.json, model.safetensors, README.md and the converted cache: 0666 & ~umask."""
     from stp_hub import convert, load_stp, save_pretrained
 
-    src = write_encoder_pth(tmp_path / "src" / "enc.pth", tiny_sd(), num_heads=TINY["num_heads"]) \
-        if (tmp_path / "src").mkdir() is None else None
+    src = (
+        write_encoder_pth(tmp_path / "src" / "enc.pth", tiny_sd(), num_heads=TINY["num_heads"])
+        if (tmp_path / "src").mkdir() is None
+        else None
+    )
     enc = load_stp(src, stp_cache_dir=tmp_path / "cache")
     save_pretrained(enc, tmp_path / "saved")
     convert(src, tmp_path / "converted", stp_cache_dir=tmp_path / "cache")
@@ -55,8 +58,11 @@ def test_extract_outputs_honour_the_umask(umask, tmp_path, tiny_model_dir, capsy
     Image.fromarray(np.zeros((16, 16, 3), np.uint8)).save(imgs / "a.png")
     out = tmp_path / "out"
     for suffix in (".npy", ".safetensors", ".pt"):
-        rc, _, err = run_cli("stp-hub", ["extract", str(imgs), "--model", str(tiny_model_dir), "--out",
-                                         str(out / f"f{suffix}"), "--quiet"], capsys)
+        rc, _, err = run_cli(
+            "stp-hub",
+            ["extract", str(imgs), "--model", str(tiny_model_dir), "--out", str(out / f"f{suffix}"), "--quiet"],
+            capsys,
+        )
         assert rc == 0, err
     _assert_modes(out, umask)
 

@@ -16,9 +16,24 @@ SIZE = 32
 def _cfg(data, out, **kw):
     from stp_hub.pretrain import TrainConfig
 
-    base = dict(data=str(data), out=str(out), arch="tiny", input_size=SIZE, batch_size=2, epochs=1, warmup_epochs=0,
-                num_workers=0, save_every=2, log_every=1, interval=2, sampling="fixed", progress=False,
-                precision="fp32", tensorboard=False, max_steps=2)
+    base = dict(
+        data=str(data),
+        out=str(out),
+        arch="tiny",
+        input_size=SIZE,
+        batch_size=2,
+        epochs=1,
+        warmup_epochs=0,
+        num_workers=0,
+        save_every=2,
+        log_every=1,
+        interval=2,
+        sampling="fixed",
+        progress=False,
+        precision="fp32",
+        tensorboard=False,
+        max_steps=2,
+    )
     base.update(kw)
     return TrainConfig(**base)
 

@@ -202,6 +202,7 @@ def _to_hubfile(v) -> HubFile:
 
 class LoggedRequest(NamedTuple):
     """One request seen by the server."""
+
     method: str
     path: str
     range: Optional[str]
@@ -211,7 +212,9 @@ class LoggedRequest(NamedTuple):
 # Server
 # ---------------------------------------------------------------------------
 
-_RESOLVE = re.compile(r"^/(?:(?P<kind>models|datasets|spaces)/)?(?P<org>[^/]+)/(?P<name>[^/]+)/resolve/(?P<rev>[^/]+)/(?P<path>.+)$")
+_RESOLVE = re.compile(
+    r"^/(?:(?P<kind>models|datasets|spaces)/)?(?P<org>[^/]+)/(?P<name>[^/]+)/resolve/(?P<rev>[^/]+)/(?P<path>.+)$"
+)
 _CDN = re.compile(r"^/lfs-cdn/(?P<org>[^/]+)/(?P<name>[^/]+)/(?P<oid>[0-9a-f]+)/(?P<path>.+)$")
 _API_INFO = re.compile(r"^/api/models/(?P<org>[^/]+)/(?P<name>[^/]+)(?:/revision/(?P<rev>[^/]+))?/?$")
 _API_TREE = re.compile(r"^/api/models/(?P<org>[^/]+)/(?P<name>[^/]+)/tree/(?P<rev>[^/]+)(?:/(?P<path>.*))?$")
@@ -228,8 +231,13 @@ class FakeHub:
     ``default_branch`` (``"main"``).
     """
 
-    def __init__(self, repos: Optional[Mapping[str, Mapping[str, Content]]] = None, *,
-                 strict_revisions: bool = True, default_branch: str = "main") -> None:
+    def __init__(
+        self,
+        repos: Optional[Mapping[str, Mapping[str, Content]]] = None,
+        *,
+        strict_revisions: bool = True,
+        default_branch: str = "main",
+    ) -> None:
         self._lock = threading.RLock()
         self._repos: Dict[str, Dict[str, HubFile]] = {}
         self._commits: Dict[str, str] = {}
@@ -334,8 +342,9 @@ class FakeHub:
         srv = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         srv.daemon_threads = True
         self._server = srv
-        self._thread = threading.Thread(target=srv.serve_forever, kwargs={"poll_interval": 0.05},
-                                        name=f"FakeHub:{self.port}", daemon=True)
+        self._thread = threading.Thread(
+            target=srv.serve_forever, kwargs={"poll_interval": 0.05}, name=f"FakeHub:{self.port}", daemon=True
+        )
         self._thread.start()
         return self
 
@@ -358,8 +367,9 @@ class FakeHub:
     def resolve_url(self, repo_id: str, path: str, revision: str = "main") -> str:
         return f"{self.url}/{repo_id}/resolve/{quote(revision, safe='')}/{quote(path)}"
 
-    def client_env(self, hf_home: Union[str, os.PathLike], *, offline: bool = False,
-                   base: Optional[Mapping[str, str]] = None) -> Dict[str, str]:
+    def client_env(
+        self, hf_home: Union[str, os.PathLike], *, offline: bool = False, base: Optional[Mapping[str, str]] = None
+    ) -> Dict[str, str]:
         """Environment for a subprocess running the real client against this server.
 
         Sets ``HF_ENDPOINT``, ``HF_HOME`` (and clears ``HF_HUB_CACHE`` /
@@ -367,20 +377,30 @@ class FakeHub:
         progress bars off, and ``HF_HUB_OFFLINE=1`` when ``offline``.
         """
         env = dict(os.environ if base is None else base)
-        for k in ("HF_HUB_CACHE", "HUGGINGFACE_HUB_CACHE", "HF_TOKEN", "HUGGING_FACE_HUB_TOKEN",
-                  "HF_HUB_OFFLINE", "TRANSFORMERS_OFFLINE", "HF_ASSETS_CACHE", "HF_XET_CACHE"):
+        for k in (
+            "HF_HUB_CACHE",
+            "HUGGINGFACE_HUB_CACHE",
+            "HF_TOKEN",
+            "HUGGING_FACE_HUB_TOKEN",
+            "HF_HUB_OFFLINE",
+            "TRANSFORMERS_OFFLINE",
+            "HF_ASSETS_CACHE",
+            "HF_XET_CACHE",
+        ):
             env.pop(k, None)
-        env.update({
-            "HF_ENDPOINT": self.url,
-            "HF_HOME": str(hf_home),
-            "HF_HUB_DISABLE_TELEMETRY": "1",
-            "HF_HUB_DISABLE_PROGRESS_BARS": "1",
-            "HF_HUB_DISABLE_IMPLICIT_TOKEN": "1",
-            "HF_HUB_ETAG_TIMEOUT": "5",
-            "HF_HUB_DOWNLOAD_TIMEOUT": "10",
-            "NO_PROXY": "127.0.0.1,localhost",
-            "no_proxy": "127.0.0.1,localhost",
-        })
+        env.update(
+            {
+                "HF_ENDPOINT": self.url,
+                "HF_HOME": str(hf_home),
+                "HF_HUB_DISABLE_TELEMETRY": "1",
+                "HF_HUB_DISABLE_PROGRESS_BARS": "1",
+                "HF_HUB_DISABLE_IMPLICIT_TOKEN": "1",
+                "HF_HUB_ETAG_TIMEOUT": "5",
+                "HF_HUB_DOWNLOAD_TIMEOUT": "10",
+                "NO_PROXY": "127.0.0.1,localhost",
+                "no_proxy": "127.0.0.1,localhost",
+            }
+        )
         for k in ("HTTP_PROXY", "HTTPS_PROXY", "ALL_PROXY", "http_proxy", "https_proxy", "all_proxy"):
             env.pop(k, None)
         if offline:
@@ -478,11 +498,9 @@ class _Handler(BaseHTTPRequestHandler):
             return
         _, f = hub._lookup(repo_id, fname)
         if f is None:
-            return self._error(404, "EntryNotFound", f"{fname} does not exist on \"{rev}\"",
-                               {"X-Repo-Commit": commit})
+            return self._error(404, "EntryNotFound", f'{fname} does not exist on "{rev}"', {"X-Repo-Commit": commit})
         if f.status is not None:
-            return self._error(int(f.status), f.error_code, f"forced error {f.status}",
-                               {"X-Repo-Commit": commit})
+            return self._error(int(f.status), f.error_code, f"forced error {f.status}", {"X-Repo-Commit": commit})
         lfs = f.is_lfs(fname)
         if f.redirect and lfs:
             etag = f.announced_etag(fname)
@@ -515,8 +533,9 @@ class _Handler(BaseHTTPRequestHandler):
         if rng and self.command == "GET":
             parsed = _parse_range(rng, body_size)
             if parsed is None:
-                return self._error(416, None, "Requested Range Not Satisfiable",
-                                   {"Content-Range": f"bytes */{body_size}"})
+                return self._error(
+                    416, None, "Requested Range Not Satisfiable", {"Content-Range": f"bytes */{body_size}"}
+                )
             start, end = parsed
             status = 206
         length = max(0, end - start + 1)
@@ -565,7 +584,7 @@ class _Handler(BaseHTTPRequestHandler):
             pos, stop = start, start + count
             while pos < stop:
                 n = min(CHUNK, stop - pos)
-                self.wfile.write(mv[pos:pos + n])
+                self.wfile.write(mv[pos : pos + n])
                 pos += n
             return
         with open(src, "rb") as fh:
@@ -584,19 +603,21 @@ class _Handler(BaseHTTPRequestHandler):
             return
         with self.server_hub._lock:
             names = sorted(self.server_hub._repos.get(repo_id, {}))
-        self._json({
-            "_id": hashlib.md5(repo_id.encode()).hexdigest()[:24],
-            "id": repo_id,
-            "modelId": repo_id,
-            "sha": commit,
-            "private": False,
-            "gated": False,
-            "disabled": False,
-            "tags": [],
-            "downloads": 0,
-            "likes": 0,
-            "siblings": [{"rfilename": n} for n in names],
-        })
+        self._json(
+            {
+                "_id": hashlib.md5(repo_id.encode()).hexdigest()[:24],
+                "id": repo_id,
+                "modelId": repo_id,
+                "sha": commit,
+                "private": False,
+                "gated": False,
+                "disabled": False,
+                "tags": [],
+                "downloads": 0,
+                "likes": 0,
+                "siblings": [{"rfilename": n} for n in names],
+            }
+        )
 
     def _api_tree(self, repo_id: str, rev: str, prefix: str) -> None:
         commit = self._check_repo_rev(repo_id, rev)
@@ -610,9 +631,12 @@ class _Handler(BaseHTTPRequestHandler):
             if prefix and not name.startswith(prefix + "/"):
                 continue
             f = files[name]
-            entry = {"type": "file", "path": name, "size": _size(f.content),
-                     "oid": _git_blob_sha1(f.content) if not f.is_lfs(name)
-                     else hashlib.sha1(f.sha256.encode()).hexdigest()}
+            entry = {
+                "type": "file",
+                "path": name,
+                "size": _size(f.content),
+                "oid": _git_blob_sha1(f.content) if not f.is_lfs(name) else hashlib.sha1(f.sha256.encode()).hexdigest(),
+            }
             if f.is_lfs(name):
                 entry["lfs"] = {"oid": f.sha256, "size": _size(f.content), "pointerSize": 134}
             out.append(entry)
@@ -657,9 +681,16 @@ except ImportError:  # pragma: no cover - pytest is a test dependency
     pass
 
 
-def run_hf_client(code: str, hub: FakeHub, hf_home: Union[str, os.PathLike], *, offline: bool = False,
-                  timeout: float = 120, extra_env: Optional[Mapping[str, str]] = None,
-                  cwd: Optional[Union[str, os.PathLike]] = None) -> subprocess.CompletedProcess:
+def run_hf_client(
+    code: str,
+    hub: FakeHub,
+    hf_home: Union[str, os.PathLike],
+    *,
+    offline: bool = False,
+    timeout: float = 120,
+    extra_env: Optional[Mapping[str, str]] = None,
+    cwd: Optional[Union[str, os.PathLike]] = None,
+) -> subprocess.CompletedProcess:
     """Run ``code`` in a fresh Python subprocess whose environment points the real
     ``huggingface_hub`` client at ``hub`` (see :meth:`FakeHub.client_env`).
 
@@ -670,5 +701,11 @@ def run_hf_client(code: str, hub: FakeHub, hf_home: Union[str, os.PathLike], *, 
     env = hub.client_env(hf_home, offline=offline)
     if extra_env:
         env.update(extra_env)
-    return subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                          timeout=timeout, cwd=None if cwd is None else str(cwd))
+    return subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=None if cwd is None else str(cwd),
+    )

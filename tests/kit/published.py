@@ -67,14 +67,14 @@ SPEC_PATH = Path(__file__).resolve().parents[1] / "data" / "stp-checkpoint-layou
 #: ``dec_heads`` do not change any shape; they are here so one dict can be splatted
 #: into both :func:`layout_shapes` / :func:`random_state_dict` and the reference
 #: forward functions (``num_heads=``, ``dec_heads=``).
-VITB = dict(embed_dim=768, depth=12, num_heads=12, patch=16, img=224,
-            dec_dim=512, dec_depth=8, dec_heads=16, mlp_ratio=4)
+VITB = dict(
+    embed_dim=768, depth=12, num_heads=12, patch=16, img=224, dec_dim=512, dec_depth=8, dec_heads=16, mlp_ratio=4
+)
 
 #: A tiny architecture with the same naming scheme, for fast tests.  It keeps the
 #: 224 px / 16 px geometry, i.e. 196 patches, so masking counts (49 / 9) are the
 #: published ones.
-TINY = dict(embed_dim=64, depth=2, num_heads=4, patch=16, img=224,
-            dec_dim=32, dec_depth=2, dec_heads=4, mlp_ratio=4)
+TINY = dict(embed_dim=64, depth=2, num_heads=4, patch=16, img=224, dec_dim=32, dec_depth=2, dec_heads=4, mlp_ratio=4)
 
 #: Published file names in the hub repo (spec ``files``).
 FILE_NAMES = {
@@ -97,6 +97,7 @@ def load_spec() -> dict:
 # ---------------------------------------------------------------------------
 # sin-cos position table
 # ---------------------------------------------------------------------------
+
 
 def sincos_table(grid_h: int, grid_w: int, dim: int) -> np.ndarray:
     """Fixed 2-D sin-cos position table, written literally from the spec.
@@ -133,6 +134,7 @@ def sincos_table(grid_h: int, grid_w: int, dim: int) -> np.ndarray:
 # Layout
 # ---------------------------------------------------------------------------
 
+
 def _grid(img, patch) -> Tuple[int, int]:
     if isinstance(img, (tuple, list)):
         h, w = int(img[0]), int(img[1])
@@ -163,10 +165,20 @@ def _vit_block(s: "OrderedDict[str, Tuple[int, ...]]", p: str, d: int, h: int) -
     _norm2_mlp(s, p, d, h)
 
 
-def layout_shapes(kind: str = "full", *, embed_dim: int = 768, depth: int = 12,
-                  num_heads: int = 12, patch: int = 16, img=224, dec_dim: int = 512,
-                  dec_depth: int = 8, mlp_ratio: int = 4, dec_heads: int = 16,
-                  in_chans: int = 3) -> "OrderedDict[str, Tuple[int, ...]]":
+def layout_shapes(
+    kind: str = "full",
+    *,
+    embed_dim: int = 768,
+    depth: int = 12,
+    num_heads: int = 12,
+    patch: int = 16,
+    img=224,
+    dec_dim: int = 512,
+    dec_depth: int = 8,
+    mlp_ratio: int = 4,
+    dec_heads: int = 16,
+    in_chans: int = 3,
+) -> "OrderedDict[str, Tuple[int, ...]]":
     """Ordered ``key -> shape`` of the published layout.
 
     ``kind="full"`` is ``stp_vitb.pth``'s ``model`` (encoder + spatial decoder
@@ -273,8 +285,7 @@ def arch_of(sd: Mapping[str, torch.Tensor]) -> dict:
     D = sd["cls_token"].shape[-1]
     patch = sd["patch_embed.proj.weight"].shape[-1]
     depth = 1 + max(int(k.split(".")[1]) for k in sd if k.startswith("blocks."))
-    out = dict(embed_dim=int(D), depth=int(depth), patch=int(patch),
-               num_patches=int(sd["pos_embed"].shape[1] - 1))
+    out = dict(embed_dim=int(D), depth=int(depth), patch=int(patch), num_patches=int(sd["pos_embed"].shape[1] - 1))
     if "decoder_pos_embed" in sd:
         out["dec_dim"] = int(sd["decoder_pos_embed"].shape[-1])
         out["dec_depth"] = 1 + max(int(k.split(".")[1]) for k in sd if k.startswith("decoder_blocks_1."))
@@ -284,6 +295,7 @@ def arch_of(sd: Mapping[str, torch.Tensor]) -> dict:
 # ---------------------------------------------------------------------------
 # Random values
 # ---------------------------------------------------------------------------
+
 
 def random_state_dict(kind: str = "full", seed: int = 0, **arch) -> "OrderedDict[str, torch.Tensor]":
     """Random float32 tensors in the published layout (see :func:`layout_shapes`).
@@ -326,6 +338,7 @@ def _is_norm_weight(key: str) -> bool:
 # Containers
 # ---------------------------------------------------------------------------
 
+
 def training_args_namespace(**overrides) -> argparse.Namespace:
     """Plausible MAE-style pre-training arguments, as an ``argparse.Namespace``.
 
@@ -333,17 +346,42 @@ def training_args_namespace(**overrides) -> argparse.Namespace:
     and ``lr = blr * 4096 / 256`` (spec ``architecture.pretraining.recipe``).
     """
     args = dict(
-        batch_size=64, epochs=50, accum_iter=1,
-        model="stp_vitb", input_size=224,
-        mask_ratio=0.75, future_mask_ratio=0.95, norm_pix_loss=True,
-        weight_decay=0.05, lr=1.5e-4 * 4096 / 256, blr=1.5e-4, min_lr=0.0,
-        warmup_epochs=5, betas=[0.9, 0.95],
-        interval=16, crop_scale=[0.8, 1.0], use_lang=False, loss_weight_future=1.0,
-        data_path="/data/egoclip/frames", csv_path="/data/egoclip/egoclip.csv",
-        output_dir="./output/lang_0.95_aug0.8_no_lang", log_dir="./output/lang_0.95_aug0.8_no_lang",
-        device="cuda", seed=0, resume="", start_epoch=0, num_workers=10, pin_mem=True,
-        world_size=64, local_rank=-1, dist_on_itp=False, dist_url="env://",
-        distributed=True, rank=0, gpu=0, dist_backend="nccl",
+        batch_size=64,
+        epochs=50,
+        accum_iter=1,
+        model="stp_vitb",
+        input_size=224,
+        mask_ratio=0.75,
+        future_mask_ratio=0.95,
+        norm_pix_loss=True,
+        weight_decay=0.05,
+        lr=1.5e-4 * 4096 / 256,
+        blr=1.5e-4,
+        min_lr=0.0,
+        warmup_epochs=5,
+        betas=[0.9, 0.95],
+        interval=16,
+        crop_scale=[0.8, 1.0],
+        use_lang=False,
+        loss_weight_future=1.0,
+        data_path="/data/egoclip/frames",
+        csv_path="/data/egoclip/egoclip.csv",
+        output_dir="./output/lang_0.95_aug0.8_no_lang",
+        log_dir="./output/lang_0.95_aug0.8_no_lang",
+        device="cuda",
+        seed=0,
+        resume="",
+        start_epoch=0,
+        num_workers=10,
+        pin_mem=True,
+        world_size=64,
+        local_rank=-1,
+        dist_on_itp=False,
+        dist_url="env://",
+        distributed=True,
+        rank=0,
+        gpu=0,
+        dist_backend="nccl",
     )
     args.update(overrides)
     return argparse.Namespace(**args)
@@ -359,12 +397,12 @@ def _cosine_lr(ns: argparse.Namespace, epoch: float) -> float:
 
 def _check_full(sd: Mapping[str, torch.Tensor]) -> None:
     if "decoder_pos_embed" not in sd or "mask_token" not in sd:
-        raise ValueError("this container holds the 'full' layout (encoder + decoders); "
-                         "build it with random_state_dict('full', ...)")
+        raise ValueError(
+            "this container holds the 'full' layout (encoder + decoders); build it with random_state_dict('full', ...)"
+        )
 
 
-def _adamw_state_dict(sd: Mapping[str, torch.Tensor], *, step: float, lr: float,
-                      seed: int = 1) -> dict:
+def _adamw_state_dict(sd: Mapping[str, torch.Tensor], *, step: float, lr: float, seed: int = 1) -> dict:
     """A genuine ``torch.optim.AdamW.state_dict()`` for the trainable tensors of ``sd``.
 
     Like MAE's ``param_groups_weight_decay``: the fixed tables (``pos_embed``,
@@ -380,9 +418,12 @@ def _adamw_state_dict(sd: Mapping[str, torch.Tensor], *, step: float, lr: float,
     nd = [torch.empty(0) for _ in no_decay]
     dd = [torch.empty(0) for _ in decay]
     opt = torch.optim.AdamW(
-        [{"params": nd, "weight_decay": 0.0, "lr_scale": 1.0},
-         {"params": dd, "weight_decay": 0.05, "lr_scale": 1.0}],
-        lr=lr, betas=(0.9, 0.95), eps=1e-8, weight_decay=0.05)
+        [{"params": nd, "weight_decay": 0.0, "lr_scale": 1.0}, {"params": dd, "weight_decay": 0.05, "lr_scale": 1.0}],
+        lr=lr,
+        betas=(0.9, 0.95),
+        eps=1e-8,
+        weight_decay=0.05,
+    )
     gen = torch.Generator().manual_seed(int(seed))
     for stand_in, real in zip(nd + dd, no_decay + decay):
         g = 1e-3 * torch.randn(real.shape, generator=gen, dtype=torch.float32)
@@ -394,8 +435,9 @@ def _adamw_state_dict(sd: Mapping[str, torch.Tensor], *, step: float, lr: float,
     return opt.state_dict()
 
 
-def write_training_checkpoint(path: PathLike, sd: Mapping[str, torch.Tensor], *,
-                              epoch: int = 49, iters_per_epoch: int = 250) -> Path:
+def write_training_checkpoint(
+    path: PathLike, sd: Mapping[str, torch.Tensor], *, epoch: int = 49, iters_per_epoch: int = 250
+) -> Path:
     """Write the original training checkpoint (``lang_0.95_aug0.8_no_lang.pth``).
 
     Container (spec ``files``): ``{'model': full layout, 'optimizer': AdamW state
@@ -408,11 +450,17 @@ def write_training_checkpoint(path: PathLike, sd: Mapping[str, torch.Tensor], *,
     ns = training_args_namespace()
     ckpt = {
         "model": OrderedDict(sd),
-        "optimizer": _adamw_state_dict(sd, step=float((epoch + 1) * iters_per_epoch),
-                                       lr=_cosine_lr(ns, epoch + 1 - 1.0 / iters_per_epoch)),
+        "optimizer": _adamw_state_dict(
+            sd, step=float((epoch + 1) * iters_per_epoch), lr=_cosine_lr(ns, epoch + 1 - 1.0 / iters_per_epoch)
+        ),
         "epoch": int(epoch),
-        "scaler": {"scale": 65536.0, "growth_factor": 2.0, "backoff_factor": 0.5,
-                   "growth_interval": 2000, "_growth_tracker": 0},
+        "scaler": {
+            "scale": 65536.0,
+            "growth_factor": 2.0,
+            "backoff_factor": 0.5,
+            "growth_interval": 2000,
+            "_growth_tracker": 0,
+        },
         "args": ns,
     }
     torch.save(ckpt, path)
@@ -429,15 +477,20 @@ def write_full_pth(path: PathLike, sd: Mapping[str, torch.Tensor], *, epoch: int
         "epoch": int(epoch),
         "args": args,
         "note": "STP ViT-B/16 encoder + spatial and temporal decoders; optimizer state stripped "
-                "from lang_0.95_aug0.8_no_lang.pth",
+        "from lang_0.95_aug0.8_no_lang.pth",
     }
     torch.save(ckpt, path)
     return path
 
 
-def write_encoder_pth(path: PathLike, sd: Mapping[str, torch.Tensor], *,
-                      num_heads: int | None = None, source_epoch: int = 49,
-                      arch: str = "stp_vitb") -> Path:
+def write_encoder_pth(
+    path: PathLike,
+    sd: Mapping[str, torch.Tensor],
+    *,
+    num_heads: int | None = None,
+    source_epoch: int = 49,
+    arch: str = "stp_vitb",
+) -> Path:
     """Write ``stp_vitb_encoder.pth``.
 
     Container: ``{'model': encoder layout (150 tensors), 'embed_dim', 'patch_size',
@@ -472,8 +525,7 @@ def write_bare_state_dict(path: PathLike, sd: Mapping[str, torch.Tensor]) -> Pat
     return path
 
 
-def write_safetensors(path: PathLike, sd: Mapping[str, torch.Tensor],
-                      metadata: Dict[str, str] | None = None) -> Path:
+def write_safetensors(path: PathLike, sd: Mapping[str, torch.Tensor], metadata: Dict[str, str] | None = None) -> Path:
     """``safetensors.torch.save_file`` of the state dict (tensors made contiguous)."""
     from safetensors.torch import save_file
 
@@ -496,8 +548,9 @@ def _container_writers(folder: Path, sd: Mapping[str, torch.Tensor], num_heads: 
     }
 
 
-def write_all_containers(folder: PathLike, sd: Mapping[str, torch.Tensor], *,
-                         num_heads: int | None = None) -> Dict[str, Path]:
+def write_all_containers(
+    folder: PathLike, sd: Mapping[str, torch.Tensor], *, num_heads: int | None = None
+) -> Dict[str, Path]:
     """Write ``sd`` (full layout) in every container into ``folder``.
 
     Returns ``{'training', 'full', 'encoder', 'bare_full', 'bare_encoder',

@@ -77,6 +77,7 @@ SD = Mapping[str, Tensor]
 # Elementary ops
 # ---------------------------------------------------------------------------
 
+
 def layer_norm(x: Tensor, weight: Tensor, bias: Tensor, eps: float = 1e-6) -> Tensor:
     """LayerNorm over the last dim, biased variance, written out."""
     mu = x.mean(dim=-1, keepdim=True)
@@ -160,20 +161,24 @@ def _block(x: Tensor, sd: SD, prefix: str, num_heads: int, eps: float) -> Tensor
 def _cross_block(x: Tensor, ctx: Tensor, sd: SD, prefix: str, num_heads: int, eps: float) -> Tensor:
     """Temporal-decoder block (spec ``architecture.decoders.temporal``)::
 
-        x += self_attn(norm1(x))
-        x += cross_attn(query_norm(x), context_norm(ctx))
-        x += mlp(norm2(x))
+    x += self_attn(norm1(x))
+    x += cross_attn(query_norm(x), context_norm(ctx))
+    x += mlp(norm2(x))
     """
     x = x + self_attention(_ln(x, sd, prefix + "norm1", eps), sd, prefix + "self_attn.", num_heads)
-    x = x + cross_attention(_ln(x, sd, prefix + "query_norm", eps),
-                            _ln(ctx, sd, prefix + "context_norm", eps),
-                            sd, prefix + "cross_attn.", num_heads)
+    x = x + cross_attention(
+        _ln(x, sd, prefix + "query_norm", eps),
+        _ln(ctx, sd, prefix + "context_norm", eps),
+        sd,
+        prefix + "cross_attn.",
+        num_heads,
+    )
     x = x + _mlp(_ln(x, sd, prefix + "norm2", eps), sd, prefix + "mlp.")
     return x
 
 
 def _n_blocks(sd: SD, prefix: str) -> int:
-    idx = {int(k[len(prefix):].split(".")[0]) for k in sd if k.startswith(prefix)}
+    idx = {int(k[len(prefix) :].split(".")[0]) for k in sd if k.startswith(prefix)}
     if not idx:
         return 0
     if idx != set(range(len(idx))):
@@ -195,6 +200,7 @@ def _table(gh: int, gw: int, dim: int, like: Tensor) -> Tensor:
 # Encoder
 # ---------------------------------------------------------------------------
 
+
 def reference_patch_embed(sd: SD, x: Tensor, *, patch: int = 16) -> Tensor:
     """Patch embedding by reshape + matmul; equals ``conv2d(x, W, b, stride=patch)``
     flattened row-major over the patch grid.
@@ -209,14 +215,17 @@ def reference_patch_embed(sd: SD, x: Tensor, *, patch: int = 16) -> Tensor:
     if h % patch or wd % patch:
         raise ValueError(f"input {h}x{wd} is not a multiple of the patch size {patch}")
     gh, gw = h // patch, wd // patch
-    cols = (x.reshape(n, c, gh, patch, gw, patch)
-             .permute(0, 2, 4, 1, 3, 5)            # (N, gh, gw, C, ph, pw)
-             .reshape(n, gh * gw, c * patch * patch))
+    cols = (
+        x.reshape(n, c, gh, patch, gw, patch)
+        .permute(0, 2, 4, 1, 3, 5)  # (N, gh, gw, C, ph, pw)
+        .reshape(n, gh * gw, c * patch * patch)
+    )
     return linear(cols, w.reshape(w.shape[0], -1), b)
 
 
-def reference_encoder_tokens(sd: SD, x: Tensor, *, num_heads: int, patch: int = 16,
-                             eps: float = 1e-6, dtype: Optional[torch.dtype] = None) -> Tensor:
+def reference_encoder_tokens(
+    sd: SD, x: Tensor, *, num_heads: int, patch: int = 16, eps: float = 1e-6, dtype: Optional[torch.dtype] = None
+) -> Tensor:
     """All tokens after the final LayerNorm ``norm``: (N, 1 + L, D); index 0 is [CLS].
 
     ``x`` is a normalised (N, 3, H, W) batch, H and W multiples of ``patch``.  The
@@ -230,7 +239,7 @@ def reference_encoder_tokens(sd: SD, x: Tensor, *, num_heads: int, patch: int = 
     n, _, h, w = x.shape
     gh, gw = h // patch, w // patch
     d = sd["cls_token"].shape[-1]
-    pos = _table(gh, gw, d, x)                     # (1 + L, D)
+    pos = _table(gh, gw, d, x)  # (1 + L, D)
     t = reference_patch_embed(sd, x, patch=patch) + pos[1:]
     cls = (sd["cls_token"].reshape(1, 1, d) + pos[:1]).expand(n, 1, d)
     t = torch.cat([cls, t], dim=1)
@@ -247,6 +256,7 @@ def reference_cls(sd: SD, x: Tensor, **kw) -> Tensor:
 # ---------------------------------------------------------------------------
 # Pre-training pieces (MAE conventions)
 # ---------------------------------------------------------------------------
+
 
 def patchify(imgs: Tensor, patch: int = 16) -> Tensor:
     """MAE ``patchify``: (N, 3, H, W) -> (N, L, p*p*3), per-patch order (p, q, c)."""
@@ -298,8 +308,7 @@ def pixel_target(imgs: Tensor, patch: int = 16, norm_pix_loss: bool = True, eps:
     return t
 
 
-def masked_mse(pred: Tensor, imgs: Tensor, mask: Tensor, *, patch: int = 16,
-               norm_pix_loss: bool = True) -> Tensor:
+def masked_mse(pred: Tensor, imgs: Tensor, mask: Tensor, *, patch: int = 16, norm_pix_loss: bool = True) -> Tensor:
     """MAE ``forward_loss``: per-patch MSE (mean over the last dim), averaged over
     removed patches only: ``sum(loss * mask) / sum(mask)``."""
     target = pixel_target(imgs, patch, norm_pix_loss)
@@ -307,8 +316,9 @@ def masked_mse(pred: Tensor, imgs: Tensor, mask: Tensor, *, patch: int = 16,
     return (loss * mask).sum() / mask.sum()
 
 
-def reference_encode_masked(sd: SD, imgs: Tensor, noise: Tensor, ratio: float, *,
-                            num_heads: int, patch: int = 16, eps: float = 1e-6):
+def reference_encode_masked(
+    sd: SD, imgs: Tensor, noise: Tensor, ratio: float, *, num_heads: int, patch: int = 16, eps: float = 1e-6
+):
     """MAE ``forward_encoder``: patch embed, + pos (rows 1..L), mask, prepend
     ``cls_token + pos row 0`` (zeros), blocks, ``norm``.
 
@@ -343,8 +353,9 @@ def _dec_pos(sd: SD, grid: Tuple[int, int], like: Tensor) -> Tensor:
     return _table(grid[0], grid[1], dd, like).unsqueeze(0)
 
 
-def reference_spatial_decoder(sd: SD, z_c: Tensor, ids_restore: Tensor, grid: Tuple[int, int], *,
-                              dec_heads: int, eps: float = 1e-6) -> Tensor:
+def reference_spatial_decoder(
+    sd: SD, z_c: Tensor, ids_restore: Tensor, grid: Tuple[int, int], *, dec_heads: int, eps: float = 1e-6
+) -> Tensor:
     """Spatial decoder (``decoder_*_1``): ``decoder_embed_1``, mask tokens, unshuffle,
     + ``decoder_pos_embed`` (regenerated for ``grid``), ``decoder_blocks_1.*``,
     ``decoder_norm``, ``decoder_pred_1``, drop the [CLS] row -> (N, L, p*p*3)."""
@@ -358,8 +369,9 @@ def reference_spatial_decoder(sd: SD, z_c: Tensor, ids_restore: Tensor, grid: Tu
     return x[:, 1:, :]
 
 
-def reference_temporal_decoder(sd: SD, z_f: Tensor, ids_restore_f: Tensor, z_c: Tensor,
-                               grid: Tuple[int, int], *, dec_heads: int, eps: float = 1e-6) -> Tensor:
+def reference_temporal_decoder(
+    sd: SD, z_f: Tensor, ids_restore_f: Tensor, z_c: Tensor, grid: Tuple[int, int], *, dec_heads: int, eps: float = 1e-6
+) -> Tensor:
     """Temporal decoder (``decoder_*_2``) -> (N, L, p*p*3).
 
     ``x = decoder_embed_2(Z_f)``, mask tokens, unshuffle with the future mask, +
@@ -384,11 +396,22 @@ def reference_temporal_decoder(sd: SD, z_f: Tensor, ids_restore_f: Tensor, z_c: 
     return x[:, 1:, :]
 
 
-def reference_pretrain_forward(sd: SD, current: Tensor, future: Tensor, noise_current: Tensor,
-                               noise_future: Tensor, *, num_heads: int = 12, dec_heads: int = 16,
-                               mask_ratio_current: float = 0.75, mask_ratio_future: float = 0.95,
-                               norm_pix_loss: bool = True, patch: int = 16, eps: float = 1e-6,
-                               dtype: Optional[torch.dtype] = None) -> Dict[str, Tensor]:
+def reference_pretrain_forward(
+    sd: SD,
+    current: Tensor,
+    future: Tensor,
+    noise_current: Tensor,
+    noise_future: Tensor,
+    *,
+    num_heads: int = 12,
+    dec_heads: int = 16,
+    mask_ratio_current: float = 0.75,
+    mask_ratio_future: float = 0.95,
+    norm_pix_loss: bool = True,
+    patch: int = 16,
+    eps: float = 1e-6,
+    dtype: Optional[torch.dtype] = None,
+) -> Dict[str, Tensor]:
     """STP pre-training forward on a (current, future) pair of normalised frames.
 
     1. ``Z_c, mask_c = encode(current, noise_current, 0.75)``;
@@ -410,10 +433,12 @@ def reference_pretrain_forward(sd: SD, current: Tensor, future: Tensor, noise_cu
     if current.shape != future.shape:
         raise ValueError(f"current {tuple(current.shape)} and future {tuple(future.shape)} differ")
     grid = (current.shape[2] // patch, current.shape[3] // patch)
-    z_c, mask_c, ids_c = reference_encode_masked(sd, current, noise_current, mask_ratio_current,
-                                                 num_heads=num_heads, patch=patch, eps=eps)
-    z_f, mask_f, ids_f = reference_encode_masked(sd, future, noise_future, mask_ratio_future,
-                                                 num_heads=num_heads, patch=patch, eps=eps)
+    z_c, mask_c, ids_c = reference_encode_masked(
+        sd, current, noise_current, mask_ratio_current, num_heads=num_heads, patch=patch, eps=eps
+    )
+    z_f, mask_f, ids_f = reference_encode_masked(
+        sd, future, noise_future, mask_ratio_future, num_heads=num_heads, patch=patch, eps=eps
+    )
     pred_c = reference_spatial_decoder(sd, z_c, ids_c, grid, dec_heads=dec_heads, eps=eps)
     pred_f = reference_temporal_decoder(sd, z_f, ids_f, z_c, grid, dec_heads=dec_heads, eps=eps)
     loss_c = masked_mse(pred_c, current, mask_c, patch=patch, norm_pix_loss=norm_pix_loss)

@@ -16,8 +16,13 @@ EXAMPLE = Path(__file__).resolve().parents[2] / "examples" / "post_pretrain_on_d
 @pytest.mark.slow
 def test_post_pretrain_example_smoke(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1"}  # the smoke run must need no network
-    res = subprocess.run([sys.executable, str(EXAMPLE), "--smoke", "--out", str(tmp_path / "work")], env=env,
-                         capture_output=True, text=True, timeout=600)
+    res = subprocess.run(
+        [sys.executable, str(EXAMPLE), "--smoke", "--out", str(tmp_path / "work")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=600,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     summary = json.loads(res.stdout.strip().splitlines()[-1])
     assert summary["steps"] == 40

@@ -26,15 +26,37 @@ from stp_hub.pretrain.visualize import grid_boxes, label_height, prediction_pane
 from tests.kit.util import write_demo_episodes
 
 SIZE = 64
-TRAIN_ARGS = ["--arch", "tiny", "--input-size", str(SIZE), "--batch-size", "2", "--interval", "4",
-              "--sampling", "fixed", "--num-workers", "0", "--precision", "fp32", "--no-progress", "--log-every", "1"]
+TRAIN_ARGS = [
+    "--arch",
+    "tiny",
+    "--input-size",
+    str(SIZE),
+    "--batch-size",
+    "2",
+    "--interval",
+    "4",
+    "--sampling",
+    "fixed",
+    "--num-workers",
+    "0",
+    "--precision",
+    "fp32",
+    "--no-progress",
+    "--log-every",
+    "1",
+]
 
 
 def cli(*args, timeout=300) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     env.pop("STP_HUB_DEBUG", None)
-    return subprocess.run([sys.executable, "-m", "stp_hub.pretrain", *map(str, args)], env=env,
-                          capture_output=True, text=True, timeout=timeout)
+    return subprocess.run(
+        [sys.executable, "-m", "stp_hub.pretrain", *map(str, args)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 @pytest.fixture(scope="module")
@@ -45,8 +67,25 @@ def demos(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def run(demos, tmp_path_factory) -> dict:
     out = tmp_path_factory.mktemp("cli") / "run"
-    res = cli("train", "--data", demos, "--out", out, "--epochs", "2", "--warmup-epochs", "1", "--max-steps", "4",
-              "--save-every", "2", "--lr", "1e-3", "--print-summary", *TRAIN_ARGS)
+    res = cli(
+        "train",
+        "--data",
+        demos,
+        "--out",
+        out,
+        "--epochs",
+        "2",
+        "--warmup-epochs",
+        "1",
+        "--max-steps",
+        "4",
+        "--save-every",
+        "2",
+        "--lr",
+        "1e-3",
+        "--print-summary",
+        *TRAIN_ARGS,
+    )
     assert res.returncode == 0, res.stderr[-3000:]
     return {"dir": out, "summary": json.loads(res.stdout.strip().splitlines()[-1]), "stderr": res.stderr}
 
@@ -63,8 +102,7 @@ def test_train_writes_log_checkpoints_and_config(run):
         assert set(r) == {"step", "epoch", "lr", "loss", "loss_current", "loss_future", "pairs_per_s", "n_failed"}
         assert r["loss"] == pytest.approx(r["loss_current"] + r["loss_future"], rel=1e-6)
         assert r["pairs_per_s"] > 0 and r["n_failed"] == 0
-    assert sorted(p.name for p in d.glob("*.pth")) == ["checkpoint-00000002.pth", "checkpoint-00000004.pth",
-                                                       "last.pth"]
+    assert sorted(p.name for p in d.glob("*.pth")) == ["checkpoint-00000002.pth", "checkpoint-00000004.pth", "last.pth"]
     cfg = json.loads((d / "run_config.json").read_text())
     assert cfg["arch"] == "tiny" and cfg["resolved"]["effective_batch"] == 2
     assert "Traceback" not in run["stderr"]
@@ -142,8 +180,9 @@ def expected_grid_size(panel: int) -> tuple:
 @pytest.mark.slow
 def test_visualize_a_pair_from_an_episode(run, demos, tmp_path):
     png = tmp_path / "grid.png"
-    res = cli("visualize", "--checkpoint", run["dir"], "--video", sorted(demos.glob("*.npy"))[0], "--index", "0",
-              "--out", png)
+    res = cli(
+        "visualize", "--checkpoint", run["dir"], "--video", sorted(demos.glob("*.npy"))[0], "--index", "0", "--out", png
+    )
     assert res.returncode == 0, res.stderr[-2000:]
     img = Image.open(png)
     assert img.format == "PNG" and img.mode == "RGB"
@@ -156,11 +195,39 @@ def test_visualize_two_image_files(run, demos, tmp_path, capsys):
     Image.fromarray(ep[2]).save(tmp_path / "cur.png")
     Image.fromarray(ep[6]).save(tmp_path / "fut.png")
     png = tmp_path / "g.png"
-    assert main(["visualize", "--checkpoint", str(run["dir"]), "--current", str(tmp_path / "cur.png"), "--future",
-                 str(tmp_path / "fut.png"), "--out", str(png), "--scale", "1"]) == 0
+    assert (
+        main(
+            [
+                "visualize",
+                "--checkpoint",
+                str(run["dir"]),
+                "--current",
+                str(tmp_path / "cur.png"),
+                "--future",
+                str(tmp_path / "fut.png"),
+                "--out",
+                str(png),
+                "--scale",
+                "1",
+            ]
+        )
+        == 0
+    )
     assert Image.open(png).size == expected_grid_size(SIZE)
-    assert main(["visualize", "--checkpoint", str(run["dir"]), "--current", str(tmp_path / "cur.png"),
-                 "--out", str(tmp_path / "h.png")]) == 2
+    assert (
+        main(
+            [
+                "visualize",
+                "--checkpoint",
+                str(run["dir"]),
+                "--current",
+                str(tmp_path / "cur.png"),
+                "--out",
+                str(tmp_path / "h.png"),
+            ]
+        )
+        == 2
+    )
     assert "--current and --future go together" in capsys.readouterr().err
 
 
@@ -225,29 +292,60 @@ def test_render_grid_real_model_keeps_visible_patches_and_predicts_the_rest():
 # ----------------------------------------------------------------------------- errors
 @pytest.mark.slow
 def test_config_error_exits_2_with_one_line_and_no_traceback(demos, tmp_path):
-    res = cli("train", "--data", demos, "--out", tmp_path / "r", "--batch-size", "50", *TRAIN_ARGS[:2],
-              "--input-size", str(SIZE))
+    res = cli(
+        "train",
+        "--data",
+        demos,
+        "--out",
+        tmp_path / "r",
+        "--batch-size",
+        "50",
+        *TRAIN_ARGS[:2],
+        "--input-size",
+        str(SIZE),
+    )
     assert res.returncode == 2
     lines = [x for x in res.stderr.splitlines() if x.startswith("stp-pretrain: error:")]
     assert len(lines) == 1 and "larger than the 12 clips" in lines[0]
     assert "Traceback" not in res.stderr
 
 
-@pytest.mark.parametrize("extra, fragment", [
-    (["--data", "/nonexistent"], "no such file or folder"),
-    (["--interval", "40"], "longer than every clip"),
-    (["--arch", "vit-z99"], "unknown architecture"),
-    (["--effective-batch", "5", "--accum-iter", "2"], "not divisible"),
-    (["--init", "/nonexistent/stp_vitb.pth"], "no such checkpoint"),
-    (["--resume", "/nonexistent/run"], "nothing to resume"),
-    (["--precision", "fp16", "--device", "cpu"], "needs a CUDA GPU"),
-])
+@pytest.mark.parametrize(
+    "extra, fragment",
+    [
+        (["--data", "/nonexistent"], "no such file or folder"),
+        (["--interval", "40"], "longer than every clip"),
+        (["--arch", "vit-z99"], "unknown architecture"),
+        (["--effective-batch", "5", "--accum-iter", "2"], "not divisible"),
+        (["--init", "/nonexistent/stp_vitb.pth"], "no such checkpoint"),
+        (["--resume", "/nonexistent/run"], "nothing to resume"),
+        (["--precision", "fp16", "--device", "cpu"], "needs a CUDA GPU"),
+    ],
+)
 def test_config_errors_in_process(demos, tmp_path, capsys, extra, fragment):
-    args = ["train", "--data", str(demos), "--out", str(tmp_path / "r"), "--arch", "tiny", "--input-size", str(SIZE),
-            "--batch-size", "2", "--sampling", "fixed", "--interval", "4", "--num-workers", "0", "--no-progress"]
+    args = [
+        "train",
+        "--data",
+        str(demos),
+        "--out",
+        str(tmp_path / "r"),
+        "--arch",
+        "tiny",
+        "--input-size",
+        str(SIZE),
+        "--batch-size",
+        "2",
+        "--sampling",
+        "fixed",
+        "--interval",
+        "4",
+        "--num-workers",
+        "0",
+        "--no-progress",
+    ]
     if "--batch-size" in extra or "--effective-batch" in extra:
         i = args.index("--batch-size")
-        del args[i:i + 2]
+        del args[i : i + 2]
     assert main(args + extra) == 2
     err = [x for x in capsys.readouterr().err.splitlines() if x.startswith("stp-pretrain: error:")]
     assert len(err) == 1 and fragment in err[0], err

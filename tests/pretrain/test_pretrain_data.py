@@ -50,18 +50,19 @@ def index_frame(n: int) -> np.ndarray:
     a = np.zeros((H, W, 3), np.uint8)
     for bit in range(8):
         if (n >> bit) & 1:
-            a[0:16, bit * 8:(bit + 1) * 8] = 255
-    a[24:40, n % (W - 8):n % (W - 8) + 8] = (255, 0, 0)
+            a[0:16, bit * 8 : (bit + 1) * 8] = 255
+    a[24:40, n % (W - 8) : n % (W - 8) + 8] = (255, 0, 0)
     return a
 
 
 def decode_index(frame: np.ndarray) -> int:
-    bits = [frame[2:14, b * 8 + 2:b * 8 + 6].mean() > 127 for b in range(8)]
+    bits = [frame[2:14, b * 8 + 2 : b * 8 + 6].mean() > 127 for b in range(8)]
     return sum(1 << b for b, on in enumerate(bits) if on)
 
 
-def write_index_video(path: str, n: int, codec: str = "libx264", bf: int = 3, gop: int = 20,
-                      x264_params: str = "") -> str:
+def write_index_video(
+    path: str, n: int, codec: str = "libx264", bf: int = 3, gop: int = 20, x264_params: str = ""
+) -> str:
     container = av.open(path, mode="w")
     stream = container.add_stream(codec, rate=25)
     stream.width, stream.height, stream.pix_fmt = W, H, "yuv420p"
@@ -175,7 +176,13 @@ def test_torch_generator_and_frozen_rules():
     g1, g2 = torch.Generator().manual_seed(5), torch.Generator().manual_seed(5)
     assert [sample_pair(90, rng=g1) for _ in range(5)] == [sample_pair(90, rng=g2) for _ in range(5)]
     rules = FrameSampling()
-    assert (rules.interval, rules.long_clip_min, rules.start_margin, rules.end_margin, rules.alpha) == (16, 60, 20, 30, 0.3)
+    assert (rules.interval, rules.long_clip_min, rules.start_margin, rules.end_margin, rules.alpha) == (
+        16,
+        60,
+        20,
+        30,
+        0.3,
+    )
     with pytest.raises(Exception):  # noqa: B017 -- frozen: any refusal to assign passes, as before
         rules.interval = 4  # frozen
     with pytest.raises(ValueError, match="interval"):
@@ -322,7 +329,11 @@ def test_lru_and_pickling(video_dir):
     import pickle
 
     ds = VideoFolderDataset(video_dir, max_open=2, **small())
-    assert [os.path.relpath(f, video_dir) for f in ds.files] == ["a.mp4", os.path.join("sub", "b.mkv"), os.path.join("sub", "c.mov")]
+    assert [os.path.relpath(f, video_dir) for f in ds.files] == [
+        "a.mp4",
+        os.path.join("sub", "b.mkv"),
+        os.path.join("sub", "c.mov"),
+    ]
     assert [ds.clip_length(i) for i in range(3)] == [80, 40, 70]
     for i in range(3):
         ds[i]
@@ -375,8 +386,7 @@ def test_same_samples_with_any_worker_count(video_dir):
     ds.set_epoch(2)
 
     def run(workers: int):
-        dl = DataLoader(ds, batch_size=2, num_workers=workers, shuffle=False,
-                        timeout=60 if workers else 0)
+        dl = DataLoader(ds, batch_size=2, num_workers=workers, shuffle=False, timeout=60 if workers else 0)
         return torch.cat([b["current"] for b in dl]), torch.cat([b["future"] for b in dl])
 
     c0, f0 = run(0)
@@ -593,7 +603,7 @@ def test_moving_shapes_video_round_trip(tmp_path):
     assert pool.n_frames(path) == 45
     got = np.stack(pool.read(path, list(range(45))))
     mse = np.mean((got.astype(np.float64) - ref) ** 2)
-    assert 10 * np.log10(255 ** 2 / mse) > 25
+    assert 10 * np.log10(255**2 / mse) > 25
     with pytest.raises(ValueError, match="even"):
         make_moving_shapes_video(tmp_path / "odd.mp4", 5, (47, 64))
 

@@ -23,7 +23,7 @@ from tests.kit.util import write_demo_episodes
 
 SIZE = 64
 
-GRAD_SCRIPT = r'''
+GRAD_SCRIPT = r"""
 import json, os, sys
 import torch
 from stp_hub.pretrain.engine import Trainer, TrainConfig
@@ -36,7 +36,7 @@ tr.accumulate(micro, epoch=0, step_in_epoch=0)
 if tr.dist.is_main:
     torch.save({n: p.grad.detach().clone() for n, p in tr.model.named_parameters()}, sys.argv[2])
 tr.close()
-'''
+"""
 
 
 pytestmark = pytest.mark.usefixtures("one_thread")
@@ -57,17 +57,43 @@ def torchrun(args, timeout=300) -> subprocess.CompletedProcess:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
     for k in ("RANK", "WORLD_SIZE", "LOCAL_RANK", "MASTER_ADDR", "MASTER_PORT"):
         env.pop(k, None)
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_addr", "127.0.0.1",
-           "--master_port", str(free_port()), *args]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--nproc_per_node",
+        "2",
+        "--master_addr",
+        "127.0.0.1",
+        "--master_port",
+        str(free_port()),
+        *args,
+    ]
     res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=timeout)
     assert res.returncode == 0, f"torchrun failed ({res.returncode}):\n{res.stderr[-4000:]}"
     return res
 
 
 def cfg_dict(demos: Path, out: Path, **kw) -> dict:
-    base = dict(data=str(demos), out=str(out), arch="tiny", input_size=SIZE, epochs=4, warmup_epochs=1, lr=2e-3,
-                num_workers=0, save_every=1000, log_every=1, interval=4, sampling="fixed", progress=False,
-                precision="fp32", tensorboard=False, device="cpu", seed=1)
+    base = dict(
+        data=str(demos),
+        out=str(out),
+        arch="tiny",
+        input_size=SIZE,
+        epochs=4,
+        warmup_epochs=1,
+        lr=2e-3,
+        num_workers=0,
+        save_every=1000,
+        log_every=1,
+        interval=4,
+        sampling="fixed",
+        progress=False,
+        precision="fp32",
+        tensorboard=False,
+        device="cpu",
+        seed=1,
+    )
     base.update(kw)
     return base
 
@@ -97,10 +123,37 @@ def test_ddp_gradients_match_single_process_for_the_same_global_batch(demos, tmp
 @pytest.mark.slow
 def test_torchrun_two_processes_train_save_resume_and_match_one_process(demos, tmp_path):
     run = tmp_path / "ddp_run"
-    common = ["--arch", "tiny", "--input-size", str(SIZE), "--batch-size", "2", "--epochs", "4",
-              "--warmup-epochs", "1", "--lr", "2e-3", "--interval", "4", "--sampling", "fixed", "--num-workers", "0",
-              "--precision", "fp32", "--no-progress", "--log-every", "1", "--save-every", "2", "--device", "cpu",
-              "--seed", "1"]
+    common = [
+        "--arch",
+        "tiny",
+        "--input-size",
+        str(SIZE),
+        "--batch-size",
+        "2",
+        "--epochs",
+        "4",
+        "--warmup-epochs",
+        "1",
+        "--lr",
+        "2e-3",
+        "--interval",
+        "4",
+        "--sampling",
+        "fixed",
+        "--num-workers",
+        "0",
+        "--precision",
+        "fp32",
+        "--no-progress",
+        "--log-every",
+        "1",
+        "--save-every",
+        "2",
+        "--device",
+        "cpu",
+        "--seed",
+        "1",
+    ]
     torchrun(["-m", "stp_hub.pretrain", "train", "--data", str(demos), "--out", str(run), "--max-steps", "4", *common])
     ck = load_checkpoint(run / "last.pth")
     st = ck["stp_pretrain"]
@@ -131,7 +184,7 @@ def without_key_bias(name: str, t: torch.Tensor) -> torch.Tensor:
     lr-sized steps of random sign. Every other tensor must agree."""
     if name.endswith("qkv.bias"):
         d = t.shape[0] // 3
-        return torch.cat([t[:d], t[2 * d:]])
+        return torch.cat([t[:d], t[2 * d :]])
     if name.endswith("cross_attn.kv.bias"):
-        return t[t.shape[0] // 2:]
+        return t[t.shape[0] // 2 :]
     return t

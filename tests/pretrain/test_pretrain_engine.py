@@ -40,9 +40,23 @@ def demos(tmp_path_factory) -> Path:
 
 
 def tiny_cfg(demos: Path, out: Path, **kw) -> TrainConfig:
-    base = dict(data=str(demos), out=str(out), arch="tiny", input_size=SIZE, batch_size=2, epochs=2,
-                warmup_epochs=1, num_workers=0, save_every=1000, log_every=1, interval=4, sampling="fixed",
-                progress=False, precision="fp32", tensorboard=False)
+    base = dict(
+        data=str(demos),
+        out=str(out),
+        arch="tiny",
+        input_size=SIZE,
+        batch_size=2,
+        epochs=2,
+        warmup_epochs=1,
+        num_workers=0,
+        save_every=1000,
+        log_every=1,
+        interval=4,
+        sampling="fixed",
+        progress=False,
+        precision="fp32",
+        tensorboard=False,
+    )
     base.update(kw)
     return TrainConfig(**base)
 
@@ -59,7 +73,7 @@ def test_lr_schedule_values():
     lr, mn = 2.4e-3, 1e-5
     assert cosine_lr(0, 50, 5, lr, mn) == 0.0
     assert cosine_lr(2.5, 50, 5, lr, mn) == pytest.approx(lr / 2, rel=1e-12)
-    assert cosine_lr(5, 50, 5, lr, mn) == pytest.approx(lr, rel=1e-12)          # peak at the end of warmup
+    assert cosine_lr(5, 50, 5, lr, mn) == pytest.approx(lr, rel=1e-12)  # peak at the end of warmup
     assert cosine_lr(27.5, 50, 5, lr, mn) == pytest.approx((lr + mn) / 2, rel=1e-12)  # half-way down the cosine
     assert cosine_lr(50, 50, 5, lr, mn) == pytest.approx(mn, rel=1e-12)
     for e in np.linspace(0, 50, 37):
@@ -71,8 +85,9 @@ def test_lr_schedule_values():
 
 def test_trainer_applies_the_schedule_per_step_with_effective_batch_scaling(demos, tmp_path):
     """The lr in log.jsonl at step s is the schedule at epoch (s-1)/steps_per_epoch, peak blr*B*accum/256."""
-    cfg = tiny_cfg(demos, tmp_path / "run", batch_size=2, accum_iter=2, epochs=3, warmup_epochs=1, blr=1e-3,
-                   min_lr=1e-5)
+    cfg = tiny_cfg(
+        demos, tmp_path / "run", batch_size=2, accum_iter=2, epochs=3, warmup_epochs=1, blr=1e-3, min_lr=1e-5
+    )
     s = train(cfg)
     eff = 2 * 2 * 1
     assert s["effective_batch"] == eff
@@ -101,16 +116,22 @@ def test_param_groups_no_decay_on_biases_norms_tokens_and_no_fixed_tables():
     names = {g["group_name"]: [n for n, _ in g["params"]] for g in groups}
     all_listed = names["decay"] + names["no_decay"]
     trainable = [n for n, p in model.named_parameters() if p.requires_grad]
-    assert sorted(all_listed) == sorted(trainable)          # every trainable parameter ...
-    assert len(all_listed) == len(set(all_listed))          # ... in exactly one group
+    assert sorted(all_listed) == sorted(trainable)  # every trainable parameter ...
+    assert len(all_listed) == len(set(all_listed))  # ... in exactly one group
     params = dict(model.named_parameters())
     for n in names["no_decay"]:
         assert n.endswith(".bias") or params[n].ndim == 1 or n in ("encoder.cls_token", "mask_token"), n
     for n in names["decay"]:
         assert params[n].ndim >= 2 and not n.endswith(".bias") and "norm" not in n.split(".")[-2], n
-    for must in ("encoder.cls_token", "mask_token", "encoder.norm.weight", "decoder_norm.weight",
-                 "decoder_blocks_2.0.query_norm.weight", "decoder_blocks_2.0.context_norm.bias",
-                 "encoder.blocks.0.attn.qkv.bias"):
+    for must in (
+        "encoder.cls_token",
+        "mask_token",
+        "encoder.norm.weight",
+        "decoder_norm.weight",
+        "decoder_blocks_2.0.query_norm.weight",
+        "decoder_blocks_2.0.context_norm.bias",
+        "encoder.blocks.0.attn.qkv.bias",
+    ):
         assert must in names["no_decay"], must
     assert "encoder.blocks.0.attn.qkv.weight" in names["decay"]
     assert "decoder_blocks_2.0.cross_attn.kv.weight" in names["decay"]
@@ -198,7 +219,7 @@ def test_mask_noise_depends_only_on_seed_epoch_and_position():
     a_c, a_f = mask_noise(3, 1, [0, 1, 2, 3], 16)
     b_c, b_f = mask_noise(3, 1, [2, 3], 16)
     assert torch.equal(a_c[2:], b_c) and torch.equal(a_f[2:], b_f)
-    assert not torch.equal(a_c, a_f)                        # current and future masks differ
+    assert not torch.equal(a_c, a_f)  # current and future masks differ
     c_c, _ = mask_noise(3, 2, [0, 1, 2, 3], 16)
     d_c, _ = mask_noise(4, 1, [0, 1, 2, 3], 16)
     assert not torch.equal(a_c, c_c) and not torch.equal(a_c, d_c)
@@ -258,8 +279,8 @@ def test_bf16_autocast_step_runs_and_keeps_fp32_master_weights(demos, tmp_path):
         m = tr.train_step([batch], 0)
         m = tr.train_step([batch], 1)  # step 0 has lr 0 (warmup starts at 0)
         after = tr.model.encoder.blocks[0].attn.qkv.weight
-        assert seen and all(d == torch.bfloat16 for d in seen)   # the matmuls ran in bf16
-        assert after.dtype == torch.float32                       # master weights stay fp32
+        assert seen and all(d == torch.bfloat16 for d in seen)  # the matmuls ran in bf16
+        assert after.dtype == torch.float32  # master weights stay fp32
         assert not torch.equal(before, after)
         assert math.isfinite(m["loss"]) and 0 < m["loss"] < 10
     finally:
@@ -349,20 +370,23 @@ def test_init_encoder_from_a_timm_or_mae_checkpoint_keeps_fresh_decoders(demos, 
 
 
 # ----------------------------------------------------------------------------- configuration errors
-@pytest.mark.parametrize("change, fragment", [
-    (dict(data="/nonexistent/clips"), "no such file or folder"),
-    (dict(interval=30), "longer than every clip"),
-    (dict(batch_size=13), "larger than the 12 clips"),
-    (dict(batch_size=None, effective_batch=7, accum_iter=2), "not divisible"),
-    (dict(arch="vit-q99"), "unknown architecture"),
-    (dict(arch="embed_dim=64,depth=2,num_heads=4,patch_size=8,bogus=1"), "unknown architecture field"),
-    (dict(input_size=60), "not a multiple of the patch size"),
-    (dict(precision="fp16", device="cpu"), "needs a CUDA GPU"),
-    (dict(init="/nonexistent/stp.pth"), "no such checkpoint"),
-    (dict(init="x.pth", init_encoder="y.pth"), "not both"),
-    (dict(warmup_epochs=5, epochs=2), "--warmup-epochs"),
-    (dict(mask_ratio_future=1.0), "--mask-ratio-future"),
-])
+@pytest.mark.parametrize(
+    "change, fragment",
+    [
+        (dict(data="/nonexistent/clips"), "no such file or folder"),
+        (dict(interval=30), "longer than every clip"),
+        (dict(batch_size=13), "larger than the 12 clips"),
+        (dict(batch_size=None, effective_batch=7, accum_iter=2), "not divisible"),
+        (dict(arch="vit-q99"), "unknown architecture"),
+        (dict(arch="embed_dim=64,depth=2,num_heads=4,patch_size=8,bogus=1"), "unknown architecture field"),
+        (dict(input_size=60), "not a multiple of the patch size"),
+        (dict(precision="fp16", device="cpu"), "needs a CUDA GPU"),
+        (dict(init="/nonexistent/stp.pth"), "no such checkpoint"),
+        (dict(init="x.pth", init_encoder="y.pth"), "not both"),
+        (dict(warmup_epochs=5, epochs=2), "--warmup-epochs"),
+        (dict(mask_ratio_future=1.0), "--mask-ratio-future"),
+    ],
+)
 def test_config_errors_are_caught_before_training(demos, tmp_path, change, fragment):
     cfg = tiny_cfg(demos, tmp_path / "run").replace(**change)
     with pytest.raises(ConfigError) as e:
@@ -388,7 +412,8 @@ def test_existing_run_dir_and_structural_resume_changes_are_refused(demos, tmp_p
 def test_resolve_arch_specs():
     a, d = resolve_arch("vit-b16")
     assert a == ArchConfig() and d == DecoderConfig()
-    a, d = resolve_arch('{"embed_dim": 96, "depth": 3, "num_heads": 3, "patch_size": 8}', "embed_dim=48,num_heads=2",
-                        input_size=32)
+    a, d = resolve_arch(
+        '{"embed_dim": 96, "depth": 3, "num_heads": 3, "patch_size": 8}', "embed_dim=48,num_heads=2", input_size=32
+    )
     assert (a.embed_dim, a.depth, a.num_heads, a.patch_size, a.img_size) == (96, 3, 3, 8, 32)
     assert (d.embed_dim, d.depth, d.num_heads) == (48, 8, 2)

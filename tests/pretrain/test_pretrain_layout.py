@@ -49,8 +49,24 @@ def test_config_errors_name_fields_and_the_cli_writes_flags():
 def test_cli_prints_flags_for_field_errors(demos, tmp_path, capsys):
     from stp_hub.pretrain.cli import main
 
-    code = main(["train", "--data", str(demos), "--out", str(tmp_path / "r"), "--arch", "tiny", "--input-size",
-                 str(SIZE), "--no-progress", "--num-workers", "0", "--mask-ratio-current", "1.5"])
+    code = main(
+        [
+            "train",
+            "--data",
+            str(demos),
+            "--out",
+            str(tmp_path / "r"),
+            "--arch",
+            "tiny",
+            "--input-size",
+            str(SIZE),
+            "--no-progress",
+            "--num-workers",
+            "0",
+            "--mask-ratio-current",
+            "1.5",
+        ]
+    )
     err = capsys.readouterr().err.strip().splitlines()[-1]
     assert code == 2 and err == "stp-pretrain: error: --mask-ratio-current must be in (0, 1), got 1.5"
 
@@ -59,16 +75,31 @@ def test_history_is_bounded_and_log_jsonl_keeps_every_step(demos, tmp_path):
     class Small(Trainer):
         HISTORY_LIMIT = 3
 
-    cfg = TrainConfig(data=str(demos), out=str(tmp_path / "run"), arch="tiny", input_size=SIZE, batch_size=2,
-                      epochs=2, warmup_epochs=1, num_workers=0, log_every=1, interval=4, sampling="fixed",
-                      progress=False, precision="fp32", tensorboard=False, max_steps=7)
+    cfg = TrainConfig(
+        data=str(demos),
+        out=str(tmp_path / "run"),
+        arch="tiny",
+        input_size=SIZE,
+        batch_size=2,
+        epochs=2,
+        warmup_epochs=1,
+        num_workers=0,
+        log_every=1,
+        interval=4,
+        sampling="fixed",
+        progress=False,
+        precision="fp32",
+        tensorboard=False,
+        max_steps=7,
+    )
     summary = Small(cfg).fit()
     assert [h["step"] for h in summary["history"]] == [5, 6, 7]
     logged = [json.loads(x) for x in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
     steps = [r["step"] for r in logged if "event" not in r]
     assert steps == list(range(1, 8))
     assert [r["loss"] for r in logged if r["step"] in (5, 6, 7) and "event" not in r] == pytest.approx(
-        [h["loss"] for h in summary["history"]], rel=1e-6)
+        [h["loss"] for h in summary["history"]], rel=1e-6
+    )
 
 
 def test_one_param_groups_for_the_three_callers():

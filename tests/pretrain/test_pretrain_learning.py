@@ -58,17 +58,37 @@ def held_out_losses(model, held: Path) -> dict:
     copy = pixel_target(cur, p, norm_pix=True)
     baseline = masked_mse(copy, fut, out.mask_future, p, norm_pix=True)
     assert out.mask_future.sum(1).eq((SIZE // p) ** 2 - 3).all()  # 95 %: 61 of 64 patches removed
-    return {"loss": out.loss.item(), "loss_current": out.loss_current.item(),
-            "loss_future": out.loss_future.item(), "copy_baseline": baseline.item()}
+    return {
+        "loss": out.loss.item(),
+        "loss_current": out.loss_current.item(),
+        "loss_future": out.loss_future.item(),
+        "copy_baseline": baseline.item(),
+    }
 
 
 @pytest.mark.slow
 def test_tiny_stp_learns_motion_on_moving_shapes(tmp_path):
     train_dir = write_episodes(tmp_path / "train", range(48))
     held = write_episodes(tmp_path / "held", range(1000, 1016))
-    cfg = TrainConfig(data=str(train_dir), out=str(tmp_path / "run"), arch="tiny", input_size=SIZE, batch_size=16,
-                      epochs=50, warmup_epochs=1, lr=2e-3, interval=INTERVAL, sampling="fixed", num_workers=0,
-                      save_every=10_000, log_every=25, precision="fp32", progress=False, tensorboard=False, seed=0)
+    cfg = TrainConfig(
+        data=str(train_dir),
+        out=str(tmp_path / "run"),
+        arch="tiny",
+        input_size=SIZE,
+        batch_size=16,
+        epochs=50,
+        warmup_epochs=1,
+        lr=2e-3,
+        interval=INTERVAL,
+        sampling="fixed",
+        num_workers=0,
+        save_every=10_000,
+        log_every=25,
+        precision="fp32",
+        progress=False,
+        tensorboard=False,
+        seed=0,
+    )
     tr = Trainer(cfg).setup()
     before = held_out_losses(tr.model, held)
     t0 = time.perf_counter()

@@ -131,8 +131,19 @@ def test_parity_tiny_any_grid(tiny_sd, size):
 def test_parity_other_ratios_and_no_norm_pix(tiny_sd):
     cur, fut, nc, nf = frames(1, 224, 224, seed=8)
     model = tiny_model(tiny_sd, mask_ratio_current=0.6, mask_ratio_future=0.9, norm_pix_loss=False)
-    assert_matches_reference(model, tiny_sd, cur, fut, nc, nf, heads=4, dec_heads=4,
-                             mask_ratio_current=0.6, mask_ratio_future=0.9, norm_pix_loss=False)
+    assert_matches_reference(
+        model,
+        tiny_sd,
+        cur,
+        fut,
+        nc,
+        nf,
+        heads=4,
+        dec_heads=4,
+        mask_ratio_current=0.6,
+        mask_ratio_future=0.9,
+        norm_pix_loss=False,
+    )
 
 
 @pytest.mark.slow
@@ -221,8 +232,11 @@ def test_bad_layouts_name_the_offending_keys(tiny_sd):
     m = tiny_model()
     bad = dict(tiny_sd)
     bad["decoder_pred_2.weight"] = torch.zeros(768, 16)
-    with pytest.raises(CheckpointError, match=r"mis-shaped: decoder_pred_2\.weight \(expected \[768, 32\], "
-                                              r"found \[768, 16\]\)"):
+    with pytest.raises(
+        CheckpointError,
+        match=r"mis-shaped: decoder_pred_2\.weight \(expected \[768, 32\], "
+        r"found \[768, 16\]\)",
+    ):
         m.load_published_state_dict(bad)
     missing = {k: v for k, v in tiny_sd.items() if k != "decoder_blocks_2.1.cross_attn.kv.bias"}
     with pytest.raises(CheckpointError, match=r"1 missing: decoder_blocks_2\.1\.cross_attn\.kv\.bias") as err:
@@ -302,10 +316,19 @@ def test_loss_is_finite_and_gradients_reach_encoder_and_both_decoders():
     for n, p in m.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), n
     nonzero = lambda p: p.grad.abs().sum().item() > 0  # noqa: E731
-    for p in (m.encoder.cls_token, m.encoder.patch_embed.proj.weight, m.encoder.blocks[0].attn.qkv.weight,
-              m.decoder_embed_1.weight, m.decoder_blocks_1[1].mlp.fc2.weight, m.decoder_pred_1.weight,
-              m.decoder_embed_2.weight, m.decoder_blocks_2[0].cross_attn.kv.weight,
-              m.decoder_blocks_2[1].context_norm.weight, m.decoder_pred_2.weight, m.mask_token):
+    for p in (
+        m.encoder.cls_token,
+        m.encoder.patch_embed.proj.weight,
+        m.encoder.blocks[0].attn.qkv.weight,
+        m.decoder_embed_1.weight,
+        m.decoder_blocks_1[1].mlp.fc2.weight,
+        m.decoder_pred_1.weight,
+        m.decoder_embed_2.weight,
+        m.decoder_blocks_2[0].cross_attn.kv.weight,
+        m.decoder_blocks_2[1].context_norm.weight,
+        m.decoder_pred_2.weight,
+        m.mask_token,
+    ):
         assert nonzero(p)
     m.zero_grad()
     m.forward_mae(cur, noise=nc).loss.backward()
@@ -329,10 +352,18 @@ def test_gradient_checkpointing_gives_the_same_loss_and_gradients(tiny_sd):
 def test_no_weight_decay_names_and_param_groups():
     m = tiny_model()
     skip = m.no_weight_decay_names()
-    assert {"encoder.cls_token", "mask_token", "encoder.norm.weight", "decoder_norm.bias",
-            "decoder_blocks_2.0.context_norm.weight", "encoder.patch_embed.proj.bias"} <= skip
-    assert not {"encoder.patch_embed.proj.weight", "decoder_blocks_2.0.cross_attn.kv.weight",
-                "decoder_pred_1.weight"} & skip
+    assert {
+        "encoder.cls_token",
+        "mask_token",
+        "encoder.norm.weight",
+        "decoder_norm.bias",
+        "decoder_blocks_2.0.context_norm.weight",
+        "encoder.patch_embed.proj.bias",
+    } <= skip
+    assert (
+        not {"encoder.patch_embed.proj.weight", "decoder_blocks_2.0.cross_attn.kv.weight", "decoder_pred_1.weight"}
+        & skip
+    )
     groups = m.param_groups(0.05)
     assert [g["weight_decay"] for g in groups] == [0.05, 0.0]
     ids = [id(p) for g in groups for p in g["params"]]
@@ -412,8 +443,12 @@ def test_pure_functions_match_the_reference():
 
 # ---------------------------------------------------------------------------- 5. load_pretrain_model
 def test_load_from_full_pth_and_training_checkpoint(tmp_path, tiny_sd):
-    for writer, container in ((write_full_pth, "full"), (write_training_checkpoint, "training"),
-                              (write_safetensors, "safetensors"), (write_bare_state_dict, "state_dict")):
+    for writer, container in (
+        (write_full_pth, "full"),
+        (write_training_checkpoint, "training"),
+        (write_safetensors, "safetensors"),
+        (write_bare_state_dict, "state_dict"),
+    ):
         path = writer(tmp_path / f"{container}.bin", tiny_sd)
         m = load_pretrain_model(path, arch=TINY_ARCH, decoder=TINY_DEC, mask_ratio_future=0.9)
         psd = m.published_state_dict()
@@ -443,20 +478,39 @@ def test_load_errors_are_clear(tmp_path, tiny_sd):
 
 
 def test_random_init_with_overrides():
-    m = load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC, mask_ratio_current=0.5,
-                            loss_weights=(1.0, 0.5), norm_pix_loss=False, temporal_decoder="joint-self")
+    m = load_pretrain_model(
+        None,
+        arch=TINY_ARCH,
+        decoder=TINY_DEC,
+        mask_ratio_current=0.5,
+        loss_weights=(1.0, 0.5),
+        norm_pix_loss=False,
+        temporal_decoder="joint-self",
+    )
     assert (m.mask_ratio_current, m.loss_weights, m.norm_pix_loss, m.temporal_decoder) == (
-        0.5, (1.0, 0.5), False, "joint-self")
+        0.5,
+        (1.0, 0.5),
+        False,
+        "joint-self",
+    )
     assert m.decoder_config == TINY_DEC and m.arch == TINY_ARCH and m.source_info["source"] is None
 
 
 def _mae_checkpoint(enc_sd):
     """ImageNet-MAE's container: encoder keys plus MAE's *single* decoder (other names, shapes)."""
     model = dict(enc_sd)
-    model.update({"mask_token": torch.randn(1, 1, 24), "decoder_pos_embed": torch.randn(1, 197, 24),
-                  "decoder_embed.weight": torch.randn(24, 64), "decoder_embed.bias": torch.randn(24),
-                  "decoder_blocks.0.norm1.weight": torch.randn(24), "decoder_norm.weight": torch.randn(24),
-                  "decoder_pred.weight": torch.randn(768, 24), "decoder_pred.bias": torch.randn(768)})
+    model.update(
+        {
+            "mask_token": torch.randn(1, 1, 24),
+            "decoder_pos_embed": torch.randn(1, 197, 24),
+            "decoder_embed.weight": torch.randn(24, 64),
+            "decoder_embed.bias": torch.randn(24),
+            "decoder_blocks.0.norm1.weight": torch.randn(24),
+            "decoder_norm.weight": torch.randn(24),
+            "decoder_pred.weight": torch.randn(768, 24),
+            "decoder_pred.bias": torch.randn(768),
+        }
+    )
     return model
 
 
@@ -496,11 +550,13 @@ def test_init_encoder_from_timm_layout_regenerates_the_table(tmp_path):
         m = load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC, init_encoder=path)
     assert torch.equal(m.encoder.norm.weight, sd["norm.weight"])
     with pytest.raises(CheckpointError, match=r"unexpected: extra\.weight"):
-        load_pretrain_model(None, arch=TINY_ARCH, decoder=TINY_DEC,
-                            init_encoder={**no_pos, "extra.weight": torch.zeros(1)})
+        load_pretrain_model(
+            None, arch=TINY_ARCH, decoder=TINY_DEC, init_encoder={**no_pos, "extra.weight": torch.zeros(1)}
+        )
     with pytest.raises(CheckpointError, match=r"mis-shaped.*pass arch="):
-        load_pretrain_model(None, arch=ArchConfig(embed_dim=32, depth=2, num_heads=4), decoder=TINY_DEC,
-                            init_encoder=no_pos)
+        load_pretrain_model(
+            None, arch=ArchConfig(embed_dim=32, depth=2, num_heads=4), decoder=TINY_DEC, init_encoder=no_pos
+        )
 
 
 @pytest.mark.slow

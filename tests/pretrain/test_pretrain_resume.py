@@ -46,9 +46,24 @@ def test_resume_continues_the_same_loss_trajectory(demos, tmp_path, workers):
     6 steps per epoch, so the resume lands mid-epoch (data position) and the run then crosses
     an epoch boundary (new order, new masks). The lr is large enough that the weights move.
     """
-    base = TrainConfig(data=str(demos), arch="tiny", input_size=SIZE, batch_size=2, epochs=3, warmup_epochs=1,
-                       lr=2e-3, num_workers=workers, save_every=5, log_every=1, interval=4, sampling="fixed",
-                       progress=False, precision="fp32", tensorboard=False, seed=3)
+    base = TrainConfig(
+        data=str(demos),
+        arch="tiny",
+        input_size=SIZE,
+        batch_size=2,
+        epochs=3,
+        warmup_epochs=1,
+        lr=2e-3,
+        num_workers=workers,
+        save_every=5,
+        log_every=1,
+        interval=4,
+        sampling="fixed",
+        progress=False,
+        precision="fp32",
+        tensorboard=False,
+        seed=3,
+    )
     a = train(base.replace(out=str(tmp_path / "straight"), max_steps=10))
     assert a["steps"] == 10 and a["steps_per_epoch"] == 6
     b1 = train(base.replace(out=str(tmp_path / "resumed"), max_steps=5))
@@ -68,9 +83,26 @@ def test_resume_continues_the_same_loss_trajectory(demos, tmp_path, workers):
 
 def test_checkpoint_container_is_published_layout_and_safe(demos, tmp_path):
     run = tmp_path / "run"
-    train(TrainConfig(data=str(demos), out=str(run), arch="tiny", input_size=SIZE, batch_size=2, epochs=1,
-                      warmup_epochs=0, num_workers=0, save_every=2, log_every=1, interval=4, sampling="fixed",
-                      progress=False, precision="fp32", max_steps=4, keep_last=1))
+    train(
+        TrainConfig(
+            data=str(demos),
+            out=str(run),
+            arch="tiny",
+            input_size=SIZE,
+            batch_size=2,
+            epochs=1,
+            warmup_epochs=0,
+            num_workers=0,
+            save_every=2,
+            log_every=1,
+            interval=4,
+            sampling="fixed",
+            progress=False,
+            precision="fp32",
+            max_steps=4,
+            keep_last=1,
+        )
+    )
     assert [s for s, _ in list_checkpoints(run)] == [4]  # keep_last=1 pruned step 2
     obj = torch.load(run / "last.pth", weights_only=True)  # no pickled objects anywhere
     assert {"model", "optimizer", "scaler", "epoch", "args", "stp_pretrain"} <= set(obj)
@@ -87,17 +119,56 @@ def test_checkpoint_container_is_published_layout_and_safe(demos, tmp_path):
 
 def _run_cli(args, **kw):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
-    return subprocess.Popen([sys.executable, "-m", "stp_hub.pretrain", *args], env=env,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+    return subprocess.Popen(
+        [sys.executable, "-m", "stp_hub.pretrain", *args],
+        env=env,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        **kw,
+    )
 
 
 @pytest.mark.slow
 def test_killed_run_resumes_from_its_last_checkpoint_without_corrupt_files(demos, tmp_path):
     run = tmp_path / "run"
-    common = ["--arch", "tiny", "--input-size", str(SIZE), "--batch-size", "2", "--interval", "4",
-              "--sampling", "fixed", "--num-workers", "0", "--precision", "fp32", "--no-progress", "--log-every", "1"]
-    proc = _run_cli(["train", "--data", str(demos), "--out", str(run), "--epochs", "100000", "--warmup-epochs", "1",
-                     "--save-every", "3", "--max-steps", "100000", *common])
+    common = [
+        "--arch",
+        "tiny",
+        "--input-size",
+        str(SIZE),
+        "--batch-size",
+        "2",
+        "--interval",
+        "4",
+        "--sampling",
+        "fixed",
+        "--num-workers",
+        "0",
+        "--precision",
+        "fp32",
+        "--no-progress",
+        "--log-every",
+        "1",
+    ]
+    proc = _run_cli(
+        [
+            "train",
+            "--data",
+            str(demos),
+            "--out",
+            str(run),
+            "--epochs",
+            "100000",
+            "--warmup-epochs",
+            "1",
+            "--save-every",
+            "3",
+            "--max-steps",
+            "100000",
+            *common,
+        ]
+    )
     try:
         deadline = time.time() + 120
         while time.time() < deadline and not list_checkpoints(run):

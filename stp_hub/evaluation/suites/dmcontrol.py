@@ -64,8 +64,17 @@ def _gym_env(domain: str, task: str, horizon: int) -> Any:
     return DMCEnv()
 
 
-def make_env(task: str, *, camera: Optional[str] = "0", size: Tuple[int, int] = (256, 256), horizon: int = 1000,
-             proprio: Any = None, flip: str = "none", image: bool = True, fast_render: bool = False) -> PixelObservation:
+def make_env(
+    task: str,
+    *,
+    camera: Optional[str] = "0",
+    size: Tuple[int, int] = (256, 256),
+    horizon: int = 1000,
+    proprio: Any = None,
+    flip: str = "none",
+    image: bool = True,
+    fast_render: bool = False,
+) -> PixelObservation:
     """``task`` is ``domain-task`` (``walker-walk``); ``camera`` a camera id (CortexBench: 0)."""
     if "-" not in task:
         raise EvaluationError(f"DMControl tasks are named domain-task (e.g. walker-walk), got {task!r}")
@@ -77,8 +86,9 @@ def make_env(task: str, *, camera: Optional[str] = "0", size: Tuple[int, int] = 
     def render(e: Any) -> np.ndarray:
         return e.unwrapped.physics.render(h, w, camera_id=cam)
 
-    return PixelObservation(env, camera=cam, size=(h, w), flip=flip, proprio=proprio, render=render if image else None,
-                            image=image)
+    return PixelObservation(
+        env, camera=cam, size=(h, w), flip=flip, proprio=proprio, render=render if image else None, image=image
+    )
 
 
 __all__ = ("make_env",)

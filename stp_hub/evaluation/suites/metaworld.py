@@ -40,7 +40,9 @@ def _metaworld() -> Any:
     try:
         return importlib.import_module("metaworld")
     except ImportError as e:
-        raise SuiteUnavailableError('the metaworld suite needs the metaworld package: pip install "stp-hub[eval]"') from e
+        raise SuiteUnavailableError(
+            'the metaworld suite needs the metaworld package: pip install "stp-hub[eval]"'
+        ) from e
 
 
 def tasks() -> Tuple[str, ...]:
@@ -60,8 +62,9 @@ def _with_cameras(cls: type) -> type:
         have = {c.name for c in spec.cameras}
         for name, (pos, target) in EXTRA_CAMERAS.items():
             if name not in have:
-                spec.worldbody.add_camera(name=name, pos=list(pos), mode=mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY,
-                                          targetbody=target)
+                spec.worldbody.add_camera(
+                    name=name, pos=list(pos), mode=mujoco.mjtCamLight.mjCAMLIGHT_TARGETBODY, targetbody=target
+                )
         model = spec.compile()
         model.vis.global_.offwidth = max(model.vis.global_.offwidth, self.width)
         model.vis.global_.offheight = max(model.vis.global_.offheight, self.height)
@@ -85,9 +88,17 @@ def _seeded(env: Any) -> Any:
     return SeededLayout(env)
 
 
-def make_env(task: str, *, camera: Optional[str] = "top_cap2", size: Tuple[int, int] = (256, 256),
-             horizon: int = MAX_PATH_LENGTH, proprio: Any = slice(0, 4), flip: str = "auto",
-             image: bool = True, fast_render: bool = False) -> PixelObservation:
+def make_env(
+    task: str,
+    *,
+    camera: Optional[str] = "top_cap2",
+    size: Tuple[int, int] = (256, 256),
+    horizon: int = MAX_PATH_LENGTH,
+    proprio: Any = slice(0, 4),
+    flip: str = "auto",
+    image: bool = True,
+    fast_render: bool = False,
+) -> PixelObservation:
     """One MetaWorld task as ``Dict(image, proprio)`` observations, ``horizon``-step episodes."""
     import gymnasium
 
@@ -112,8 +123,9 @@ def make_env(task: str, *, camera: Optional[str] = "top_cap2", size: Tuple[int, 
     base.seed(0)
     base.reset()  # a first layout, so the model state is valid before any render
     env = gymnasium.wrappers.TimeLimit(base, max_episode_steps=horizon)
-    return PixelObservation(_seeded(env), camera=camera, size=size, flip=flip, proprio=proprio, image=image,
-                            fast=fast_render)
+    return PixelObservation(
+        _seeded(env), camera=camera, size=size, flip=flip, proprio=proprio, image=image, fast=fast_render
+    )
 
 
 def expert(task: str) -> Callable[[Any, Dict[str, Any]], np.ndarray]:

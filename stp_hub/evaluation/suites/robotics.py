@@ -26,8 +26,7 @@ from ..pixels import PixelObservation
 from ..runtime import prepare_rendering
 
 ADROIT_PROPRIO = {"AdroitHandPen-v1": 24, "AdroitHandRelocate-v1": 30}
-KITCHEN_TASKS = ("microwave", "kettle", "light switch", "top burner", "bottom burner", "slide cabinet",
-                 "hinge cabinet")
+KITCHEN_TASKS = ("microwave", "kettle", "light switch", "top burner", "bottom burner", "slide cabinet", "hinge cabinet")
 
 
 def _gym() -> Any:
@@ -35,8 +34,9 @@ def _gym() -> Any:
     try:
         gr = importlib.import_module("gymnasium_robotics")
     except ImportError as e:
-        raise SuiteUnavailableError('Adroit and Franka-Kitchen need gymnasium-robotics: '
-                                    'pip install "stp-hub[robotics]"') from e
+        raise SuiteUnavailableError(
+            'Adroit and Franka-Kitchen need gymnasium-robotics: pip install "stp-hub[robotics]"'
+        ) from e
     import gymnasium
 
     gymnasium.register_envs(gr)
@@ -57,9 +57,17 @@ def _kitchen_success(task: str) -> Any:
     return KitchenSuccess
 
 
-def make_adroit(task: str, *, camera: Optional[str] = "vil_camera", size: Tuple[int, int] = (256, 256),
-                horizon: int = 100, proprio: Any = None, flip: str = "auto", image: bool = True,
-                fast_render: bool = False) -> PixelObservation:
+def make_adroit(
+    task: str,
+    *,
+    camera: Optional[str] = "vil_camera",
+    size: Tuple[int, int] = (256, 256),
+    horizon: int = 100,
+    proprio: Any = None,
+    flip: str = "auto",
+    image: bool = True,
+    fast_render: bool = False,
+) -> PixelObservation:
     gym = _gym()
     if task not in ADROIT_PROPRIO:
         raise EvaluationError(f"unknown Adroit task {task!r}; the paper's are {sorted(ADROIT_PROPRIO)}")
@@ -68,9 +76,17 @@ def make_adroit(task: str, *, camera: Optional[str] = "vil_camera", size: Tuple[
     return PixelObservation(env, camera=camera, size=size, flip=flip, proprio=prop, image=image, fast=fast_render)
 
 
-def make_kitchen(task: str, *, camera: Optional[str] = "left_cap", size: Tuple[int, int] = (224, 224),
-                 horizon: int = 50, proprio: Any = None, flip: str = "auto", image: bool = True,
-                 fast_render: bool = False) -> PixelObservation:
+def make_kitchen(
+    task: str,
+    *,
+    camera: Optional[str] = "left_cap",
+    size: Tuple[int, int] = (224, 224),
+    horizon: int = 50,
+    proprio: Any = None,
+    flip: str = "auto",
+    image: bool = True,
+    fast_render: bool = False,
+) -> PixelObservation:
     gym = _gym()
     if task not in KITCHEN_TASKS:
         raise EvaluationError(f"unknown Franka-Kitchen task {task!r}; choose one of {list(KITCHEN_TASKS)}")
