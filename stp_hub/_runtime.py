@@ -84,10 +84,8 @@ def thread_limit(num_threads: Optional[int]) -> Iterator[None]:
     if num_threads is None:
         yield
         return
-    if int(num_threads) < 1:
-        raise InvalidInputError(f"num_threads must be >= 1 (or None to keep torch's setting), got {num_threads}")
     before = torch.get_num_threads()
-    torch.set_num_threads(int(num_threads))
+    torch.set_num_threads(num_threads)
     try:
         yield
     finally:

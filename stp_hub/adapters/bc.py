@@ -15,6 +15,7 @@ from typing import TYPE_CHECKING, Any, Callable, Iterator, List, Optional, Seque
 import torch
 from torch import nn
 
+from .._runtime import positive_int
 from ..errors import InvalidInputError
 
 if TYPE_CHECKING:  # at run time it is imported where it is used (_fuser)
@@ -164,10 +165,8 @@ def train_bc(
     """
     from tqdm.auto import tqdm
 
-    if epochs < 1:
-        raise InvalidInputError(f"epochs must be >= 1, got {epochs}")
-    if batch_size < 1:
-        raise InvalidInputError(f"batch_size must be >= 1, got {batch_size}")
+    epochs = positive_int(epochs, "epochs")
+    batch_size = positive_int(batch_size, "batch_size")
     if len(dataset) == 0:
         raise InvalidInputError("the dataset is empty")
     if device is None:
