@@ -32,7 +32,7 @@ from .inference.extractor import FeatureExtractor
 from .inference.fused import FusedBlocks
 from .layout import encoder_layout, sincos_pos_table
 from .pos_table import PosTableCache
-from .registry import ArchConfig, DataConfig
+from .registry import ArchConfig, DataConfig, nearest_multiple
 from .vit import VisionTransformer
 
 #: The mixin's card, used only where stp_hub writes none (an architecture it has no card for).
@@ -219,7 +219,7 @@ class STPEncoder(
         if h % p or w % p or h == 0 or w == 0:
             raise InvalidInputError(
                 f"image size {h}x{w} is not a multiple of the patch size {p}: "
-                f"resize to e.g. {max(p, round(h / p) * p)}x{max(p, round(w / p) * p)}, "
+                f"resize to e.g. {nearest_multiple(h, p)}x{nearest_multiple(w, p)}, "
                 "or use enc.extract(...), which resizes to the data config"
             )
         if x.shape[0] == 0:

@@ -252,3 +252,11 @@ def resolve_source(
         repo_id=repo_id or os.environ.get(ENV_REPO_ID) or variant.source.repo_id,
         revision=revision or os.environ.get(ENV_REVISION) or variant.source.revision,
     )
+
+
+def nearest_multiple(size: int, patch: int) -> int:
+    """The size closest to ``size`` that a ViT with ``patch``-pixel patches takes (at least one patch).
+
+    The one rule behind every "not a multiple of the patch size: resize to e.g. ..." hint.
+    """
+    return max(patch, round(size / patch) * patch)

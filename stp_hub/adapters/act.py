@@ -65,7 +65,7 @@ from torch import nn
 
 from ..errors import InvalidInputError, InvalidInputTypeError
 from ..inference.extractor import FeatureExtractor
-from ..registry import IMAGENET_MEAN, IMAGENET_STD
+from ..registry import IMAGENET_MEAN, IMAGENET_STD, nearest_multiple
 
 if TYPE_CHECKING:
     from ..encoder import STPEncoder
@@ -162,8 +162,8 @@ class STPBackbone(nn.Module):
         if x.shape[-2] % p or x.shape[-1] % p:
             raise InvalidInputError(
                 f"image size {x.shape[-2]}x{x.shape[-1]} is not a multiple of the patch size {p}: "
-                f"pass STPBackbone(..., resize=({max(p, round(x.shape[-2] / p) * p)}, "
-                f"{max(p, round(x.shape[-1] / p) * p)})) or resize the camera images"
+                f"pass STPBackbone(..., resize=({nearest_multiple(x.shape[-2], p)}, "
+                f"{nearest_multiple(x.shape[-1], p)})) or resize the camera images"
             )
         if self.extractor.model is not self.encoder:  # the encoder was swapped after construction
             self.extractor = FeatureExtractor(
@@ -221,6 +221,6 @@ def _check_act_cameras(act_model: nn.Module, backbone: STPBackbone) -> None:
         if h % p or w % p:
             raise InvalidInputError(
                 f"camera {key!r} is {h}x{w}, not a multiple of the patch size {p}: pass "
-                f"swap_act_backbone(..., resize=({max(p, round(h / p) * p)}, {max(p, round(w / p) * p)})) "
+                f"swap_act_backbone(..., resize=({nearest_multiple(h, p)}, {nearest_multiple(w, p)})) "
                 "(or use the act_stp policy type, whose config field is `resize`)"
             )

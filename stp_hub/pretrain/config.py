@@ -14,7 +14,7 @@ from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 
 from ..errors import STPHubError
-from ..registry import ArchConfig, DecoderConfig, get_variant, is_registered, list_models
+from ..registry import ArchConfig, DecoderConfig, get_variant, is_registered, list_models, nearest_multiple
 
 __all__ = [
     "TrainConfig",
@@ -276,7 +276,7 @@ def resolve_arch(
         if "img_size" not in fields and isinstance(p, int) and p > 0 and input_size % p:
             raise ConfigError(
                 f"input_size {input_size} is not a multiple of the patch size {p}; use e.g. "
-                f"{max(p, round(input_size / p) * p)}",
+                f"{nearest_multiple(input_size, p)}",
                 ("input_size",),
             )
         arch = _build(ArchConfig, {"img_size": input_size, **fields}, "architecture")

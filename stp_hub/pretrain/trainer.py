@@ -35,7 +35,7 @@ import numpy as np
 import torch
 from torch.utils.data import DataLoader
 
-from ..registry import get_variant, is_registered, list_models
+from ..registry import get_variant, is_registered, list_models, nearest_multiple
 from . import checkpointing as ckio
 from .config import DATA_KINDS, ConfigError, TrainConfig, resolve_arch
 from .distributed import DistInfo, PairSampler, all_reduce, setup_distributed, teardown_distributed, wrap_ddp
@@ -137,7 +137,7 @@ class Trainer:
         if cfg.input_size % p:
             raise ConfigError(
                 f"input_size {cfg.input_size} is not a multiple of the patch size {p}; use e.g. "
-                f"{max(p, round(cfg.input_size / p) * p)}",
+                f"{nearest_multiple(cfg.input_size, p)}",
                 ("input_size",),
             )
         self.num_patches = (cfg.input_size // p) ** 2

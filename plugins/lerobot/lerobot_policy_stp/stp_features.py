@@ -28,6 +28,7 @@ from stp_hub import STPHubError, load_stp
 from stp_hub.adapters.act import STPBackbone
 from stp_hub.adapters.cache import state_dict_sha256
 from stp_hub.encoder import STPEncoder
+from stp_hub.registry import nearest_multiple
 
 log = logging.getLogger(__name__)
 
@@ -156,7 +157,7 @@ def check_cameras(
         sizes = dict(cameras)
         for key, (h, w) in sizes.items():
             if h % patch or w % patch or h == 0 or w == 0:
-                good = [max(patch, round(h / patch) * patch), max(patch, round(w / patch) * patch)]
+                good = [nearest_multiple(h, patch), nearest_multiple(w, patch)]
                 other = f"change `{size_field}`" if size_field else "record the camera at such a size"
                 raise STPPolicyConfigError(
                     f"camera {key!r} gives STP {h}x{w} images, not a multiple of the patch size {patch}: set "
